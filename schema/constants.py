@@ -1,0 +1,37 @@
+"""Format facts of the `town` trace, in one place."""
+
+from __future__ import annotations
+
+# Bump the major number on any change a reader of the previous version would misread.
+SCHEMA_VERSION = "1.0"
+# Readers accept traces whose schema version has this major number.
+SCHEMA_MAJOR = 1
+
+MCAP_PROFILE = "town"
+SCHEMA_ENCODING = "jsonschema"
+MESSAGE_ENCODING = "json"
+
+TOPIC_RUN = "/town/run"
+TOPIC_ROUTE = "/town/route"
+TOPIC_STEP = "/town/step"
+TOPIC_EPISODE = "/town/episode"
+# Closing record with per-kind counts, so that a reader notices removed or added records.
+TOPIC_END = "/town/end"
+
+TRACE_GLOB = "*.mcap"
+
+# Stable names of the record kinds, as they appear in each message's `kind` field.
+KIND_RUN = "run_header"
+KIND_ROUTE = "route"
+KIND_STEP = "step"
+KIND_EPISODE = "episode"
+KIND_END = "trace_end"
+
+TOPIC_BY_KIND = {
+    KIND_RUN: TOPIC_RUN,
+    KIND_ROUTE: TOPIC_ROUTE,
+    KIND_STEP: TOPIC_STEP,
+    KIND_EPISODE: TOPIC_EPISODE,
+    KIND_END: TOPIC_END,
+}
+KIND_BY_TOPIC = {topic: kind for kind, topic in TOPIC_BY_KIND.items()}

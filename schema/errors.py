@@ -1,0 +1,69 @@
+"""The project's error tree.
+
+Every error `town` raises on purpose roots in `TownError`. The tree splits by who is at fault:
+`DataError` for bad untrusted input (a trace, a memory file, an input line), `UsageError` for a
+caller's misuse (an unknown renderer name, a missing option). The CLI maps the first branch to
+exit code 2 and the second to exit code 3. Messages always say where (file, line, field).
+"""
+
+from __future__ import annotations
+
+
+class TownError(Exception):
+    """Root of every error the project raises deliberately."""
+
+
+class DataError(TownError):
+    """Bad untrusted data: a trace, a memory file, an input file. CLI exit code 2."""
+
+
+class UsageError(TownError):
+    """A caller's misuse: unknown names, contradictory options. CLI exit code 3."""
+
+
+class InputRecordError(DataError):
+    """One record of an input file (JSONL, text) is unusable."""
+
+    def __init__(self, path: str, line: int, field: str, problem: str) -> None:
+        self.path, self.line, self.field, self.problem = path, line, field, problem
+        super().__init__(f"{path}:{line}: field '{field}': {problem}")
+
+
+class MemoryFileError(DataError):
+    """A memory file is unreadable or does not match the memory format."""
+
+    def __init__(self, path: str, field: str, problem: str) -> None:
+        self.path, self.field, self.problem = path, field, problem
+        super().__init__(f"{path}: field '{field}': {problem}")
+
+
+class TraceError(DataError):
+    """A trace file is unreadable, truncated, or does not match the trace schema."""
+
+    def __init__(self, path: str, where: str, problem: str) -> None:
+        self.path, self.where, self.problem = path, where, problem
+        super().__init__(f"{path}: {where}: {problem}")
+
+
+class TraceTruncatedError(TraceError):
+    """The trace ends mid-record: the writer was killed or the file was cut."""
+
+
+class SchemaVersionError(TraceError):
+    """The trace was written with a schema version this reader does not read."""
+
+
+class UnknownNameError(UsageError):
+    """A name (renderer, method, profile, encoder, ...) is not in its registry."""
+
+    def __init__(self, what: str, name: str, known: list[str]) -> None:
+        import difflib
+
+        self.what, self.name, self.known = what, name, known
+        close = difflib.get_close_matches(name, known, n=1)
+        hint = f"; did you mean '{close[0]}'?" if close else ""
+        super().__init__(f"unknown {what} '{name}' (known: {', '.join(known)}){hint}")
+
+
+class PromptLockError(UsageError):
+    """A policy wrapper was asked to act with a prompt other than the episode's resolved prompt."""
