@@ -1,0 +1,31 @@
+"""`town_core`: the TOWN-VLA prompt-authority interface.
+
+    from town_core import TownInterface
+    prompt = TownInterface().resolve("put the black bowl on the plate").prompt
+"""
+
+from town_core.config import METHODS, PROFILES, TownConfig
+from town_core.interface import Resolution, TownInterface
+from town_core.memory import Memory, MemoryEntry, load_memory
+from town_core.parser import parse_context, parse_task, signature
+from town_core.policy import FrozenPolicy, PromptLockedPolicy
+from town_core.render import RENDERERS, prompt_renderer, render_capsule
+
+__all__ = [
+    "METHODS",
+    "PROFILES",
+    "RENDERERS",
+    "FrozenPolicy",
+    "Memory",
+    "MemoryEntry",
+    "PromptLockedPolicy",
+    "Resolution",
+    "TownConfig",
+    "TownInterface",
+    "load_memory",
+    "parse_context",
+    "parse_task",
+    "prompt_renderer",
+    "render_capsule",
+    "signature",
+]

@@ -1,0 +1,124 @@
+"""The `town` command line.
+
+Exit codes (every subcommand): 0 success, 2 bad data (an input line, a memory file, a trace),
+3 bad usage (an unknown name, a missing option, an output that exists). Errors print one line.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+from collections import Counter
+from collections.abc import Sequence
+from pathlib import Path
+from typing import NoReturn
+
+from schema.errors import DataError, TownError, UsageError
+from town_core.config import TownConfig
+
+EXIT_OK, EXIT_DATA, EXIT_USAGE = 0, 2, 3
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse, but usage errors exit with the project's usage code 3."""
+
+    def error(self, message: str) -> NoReturn:
+        self.print_usage(sys.stderr)
+        self.exit(EXIT_USAGE, f"{self.prog}: error: {message}\n")
+
+
+def _interface_options(p: argparse.ArgumentParser) -> None:
+    from town_core.config import METHODS, PROFILES
+    from town_core.render import RENDERERS
+
+    p.add_argument("--method", default="town", help=f"one of {', '.join(METHODS)} (default: town)")
+    p.add_argument("--profile", default="strict", help=f"one of {', '.join(PROFILES)} (default: strict)")
+    p.add_argument("--renderer", default="openvla-oft", help=f"one of {', '.join(RENDERERS)} (default: openvla-oft)")
+    p.add_argument("--admission", default="always_on", help="always_on (default) or task_prior")
+    p.add_argument("--manifest", default=None, help="task_prior manifest: built-in name or path (default: five-suite)")
+    p.add_argument("--memory", default=None, help="memory JSON file (default: the embedded 48-entry LIBERO memory)")
+    p.add_argument("--encoder", default="minilm", help="minilm (default) or open_clip:<ARCH>")
+    p.add_argument("--checkpoint", default=None, help="local checkpoint for an open_clip encoder")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(prog="town", description="Auditable prompt authority for frozen VLA policies (TOWN-VLA).")
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
+
+    route = sub.add_parser("route", help="route instructions into an MCAP trace")
+    route.add_argument("input", help="JSONL (instruction, optional id and label) or text, one instruction a line")
+    route.add_argument("--out", required=True, help="trace file to write (.mcap)")
+    route.add_argument("--force", action="store_true", help="overwrite --out if it exists")
+    _interface_options(route)
+
+    demo = sub.add_parser("demo", help="the main job: route the embedded LIBERO tasks with each method into traces/")
+    demo.add_argument("--out-dir", default="traces", help="folder for the traces (default: traces/)")
+    return parser
+
+
+def _config(args: argparse.Namespace) -> TownConfig:
+    return TownConfig(
+        method=args.method,
+        profile=args.profile,
+        renderer=args.renderer,
+        admission=args.admission,
+        manifest=args.manifest,
+        memory=args.memory,
+        encoder=args.encoder,
+        encoder_checkpoint=args.checkpoint,
+    )
+
+
+def cmd_route(args: argparse.Namespace) -> int:
+    from town_core.inputs import read_inputs
+    from town_core.interface import TownInterface
+    from town_core.routing import route_all
+
+    out = Path(args.out)
+    if out.exists() and not args.force:
+        raise UsageError(f"{out} exists; pass --force to overwrite it")
+    config = _config(args)
+    inputs = read_inputs(args.input)
+    interface = TownInterface(config)
+    counts = route_all(interface, inputs, out, source=args.input)
+    _print_counts(f"{len(inputs)} routes -> {out}", counts)
+    return EXIT_OK
+
+
+def _print_counts(title: str, counts: Counter[str]) -> None:
+    print(title)
+    for state in ("bypass", "rejected", "authorized"):
+        print(f"  {state:<10} {counts.get(state, 0):>7}")
+
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    from town_core.demo import run_demo
+
+    run_demo(Path(args.out_dir))
+    return EXIT_OK
+
+
+COMMANDS = {"route": cmd_route, "demo": cmd_demo}
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of `town`; returns the exit code."""
+    os.environ.setdefault("HF_HUB_OFFLINE", "1")
+    os.environ.setdefault("TRANSFORMERS_OFFLINE", "1")
+    args = build_parser().parse_args(argv)
+    try:
+        return COMMANDS[args.command](args)
+    except DataError as err:
+        print(f"town {args.command}: error: {err}", file=sys.stderr)
+        return EXIT_DATA
+    except UsageError as err:
+        print(f"town {args.command}: usage error: {err}", file=sys.stderr)
+        return EXIT_USAGE
+    except TownError as err:  # a TownError outside both branches is a bug in the error tree
+        print(f"town {args.command}: error: {err}", file=sys.stderr)
+        return EXIT_DATA
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

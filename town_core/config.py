@@ -1,0 +1,59 @@
+"""The frozen configuration of a TOWN interface, with every cross-field check in one place."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from schema.errors import UnknownNameError, UsageError
+from schema.records import Coefficients
+from town_core.admission import GATES
+from town_core.render import DEFAULT_RENDERER, RENDERERS
+
+PROFILES = ("strict", "paper")
+METHODS = ("town", "base", "raw_append", "capsule_top1", "reranked")
+# Methods that compute the compatibility score and inspect in reranked order.
+RERANKING_METHODS = frozenset({"town", "reranked"})
+
+
+@dataclass(frozen=True)
+class TownConfig:
+    """Everything that decides a route, frozen before evaluation and logged in the run header."""
+
+    # Which method resolves the prompt: the complete interface or one of the comparison methods.
+    method: str = "town"
+    # "strict" (fail closed on anything the capsule cannot represent) or "paper" (the paper's rule).
+    profile: str = "strict"
+    # Prompt renderer P of the backbone.
+    renderer: str = DEFAULT_RENDERER
+    # Admission gate: "always_on" or "task_prior".
+    admission: str = "always_on"
+    # task_prior manifest: a built-in name or a path; None means the paper's five-suite manifest.
+    manifest: str | None = None
+    # Memory file; None means the embedded default memory (48 LIBERO entries).
+    memory: str | None = None
+    # Text encoder: "minilm" or "open_clip:<ARCH>".
+    encoder: str = "minilm"
+    # Local checkpoint for open_clip encoders.
+    encoder_checkpoint: str | None = None
+    # Retrieved candidates per route (K).
+    top_k: int = 5
+    # Inspection budget of the cascade (Top-2).
+    max_checks: int = 2
+    # Frozen score coefficients (paper Eq. 5).
+    coefficients: Coefficients = field(default_factory=Coefficients)
+
+    def __post_init__(self) -> None:
+        if self.method not in METHODS:
+            raise UnknownNameError("method", self.method, list(METHODS))
+        if self.profile not in PROFILES:
+            raise UnknownNameError("profile", self.profile, list(PROFILES))
+        if self.renderer not in RENDERERS:
+            raise UnknownNameError("renderer", self.renderer, sorted(RENDERERS))
+        if self.admission not in GATES:
+            raise UnknownNameError("admission gate", self.admission, list(GATES))
+        if not 1 <= self.top_k <= 1000:
+            raise UsageError(f"top_k must be between 1 and 1000, got {self.top_k}")
+        if not 1 <= self.max_checks <= self.top_k:
+            raise UsageError(f"max_checks must be between 1 and top_k={self.top_k}, got {self.max_checks}")
+        if self.manifest is not None and self.admission != "task_prior":
+            raise UsageError("a manifest only applies to --admission task_prior")

@@ -1,0 +1,282 @@
+"""`TownInterface`: resolve one instruction into the one prompt a frozen policy receives.
+
+    town = TownInterface()                      # strict profile, openvla-oft renderer, default memory
+    prompt = town.resolve(task_description).prompt
+
+Every call returns a `Resolution` whose `route` is the typed trace record of the decision.
+Execution initialises u* = l; only an authorized candidate may replace it with a capsule; any
+other outcome returns P(l) byte for byte.
+"""
+
+from __future__ import annotations
+
+import time
+import uuid
+from dataclasses import dataclass
+from importlib.metadata import version
+from pathlib import Path
+
+import numpy as np
+
+from schema.constants import SCHEMA_VERSION
+from schema.errors import DataError
+from schema.hashing import sha256_text
+from schema.io import TraceWriter
+from schema.records import (
+    Budget,
+    Candidate,
+    Capsule,
+    Check,
+    MemoryInfo,
+    Route,
+    RouteState,
+    RunHeader,
+    Signature,
+    TaskParse,
+    Timings,
+)
+from town_core.admission import build_admission
+from town_core.cascade import check_reasons, run_cascade
+from town_core.config import RERANKING_METHODS, TownConfig
+from town_core.encoders import CachedEncoder, TextEncoder, build_encoder
+from town_core.index import MemoryIndex
+from town_core.memory import Memory, MemoryEntry, load_memory
+from town_core.parser import parse_context, parse_task, signature, task_signature
+from town_core.render import prompt_renderer, render_capsule
+from town_core.score import Components, components, rerank, score
+
+
+class InstructionError(DataError):
+    """An instruction that cannot be hashed (not encodable as UTF-8)."""
+
+
+@dataclass(frozen=True)
+class Resolution:
+    """The outcome of one route."""
+
+    # u*: the resolved instruction.
+    instruction: str
+    # p* = P(u*): the exact prompt the policy receives for the whole episode.
+    prompt: str
+    # SHA-256 of p*'s UTF-8 bytes.
+    prompt_sha256: str
+    # "bypass", "rejected" or "authorized".
+    state: RouteState
+    # The trace record of the decision.
+    route: Route
+
+
+@dataclass
+class _Stopwatch:
+    last: int
+
+    def lap(self) -> int:
+        now = time.perf_counter_ns()
+        elapsed, self.last = now - self.last, now
+        return elapsed
+
+
+class TownInterface:
+    """The TOWN-VLA prompt-authority interface, configured once and frozen."""
+
+    def __init__(
+        self,
+        config: TownConfig | None = None,
+        *,
+        memory: Memory | None = None,
+        encoder: TextEncoder | None = None,
+        run_id: str | None = None,
+    ) -> None:
+        """Load memory, encoder and index for `config`; `memory`/`encoder` override what it names."""
+        self.config = config or TownConfig()
+        self._render = prompt_renderer(self.config.renderer)
+        self.admission = build_admission(self.config.admission, self.config.manifest)
+        self.memory = memory or load_memory(self.config.memory)
+        self._contexts = {e.id: parse_context(e.context) for e in self.memory.entries}
+        self.encoder: TextEncoder | None = None
+        self._index: MemoryIndex | None = None
+        if self.config.method != "base":
+            self.encoder = encoder or CachedEncoder(build_encoder(self.config.encoder, self.config.encoder_checkpoint))
+            vectors = self.encoder.encode([e.description for e in self.memory.entries])
+            ids = [e.id for e in self.memory.entries]
+            self._index = MemoryIndex(ids, np.asarray(vectors, dtype=np.float32), self.encoder.info)
+        self.run_id = run_id or uuid.uuid4().hex[:16]
+        self._routes = 0
+        self.header = RunHeader(
+            schema_version=SCHEMA_VERSION,
+            software_version=version("town"),
+            run_id=self.run_id,
+            created_unix_ns=time.time_ns(),
+            method=self.config.method,  # type: ignore[arg-type]
+            profile=self.config.profile,  # type: ignore[arg-type]
+            renderer=self.config.renderer,  # type: ignore[arg-type]
+            top_k=self.config.top_k,
+            max_checks=self.config.max_checks,
+            coefficients=self.config.coefficients,
+            encoder=self.encoder.info if self.encoder else None,
+            memory=MemoryInfo(sha256=self.memory.sha256, entries=len(self.memory.entries), source=self.memory.source),
+            admission=self.admission.info(),
+        )
+
+    def open_trace(self, path: str | Path) -> TraceWriter:
+        """A trace writer for this interface's routes, headed by its run header."""
+        return TraceWriter(path, self.header)
+
+    def resolve(self, instruction: str, *, label: str | None = None, input_id: str | None = None) -> Resolution:
+        """Resolve the prompt for one episode whose base instruction is `instruction`.
+
+        `label` is the benchmark label z (read only by task_prior admission); `input_id` is the
+        caller's id, copied into the route. Deterministic for a fixed configuration and memory.
+        """
+        try:
+            instruction.encode("utf-8")
+        except UnicodeEncodeError as err:
+            raise InstructionError(f"instruction is not encodable as UTF-8: {err.reason} at {err.start}") from err
+        clock = _Stopwatch(time.perf_counter_ns())
+        self._routes += 1
+        task = parse_task(instruction)
+        task_sig = task_signature(task)
+        admitted = self.config.method != "base" and self.admission.admit(label)
+        laps: dict[str, int] = {}
+        candidates: tuple[Candidate, ...] = ()
+        order: tuple[str, ...] = ()
+        checks: tuple[Check, ...] = ()
+        chosen: int | None = None
+        capsule: Capsule | None = None
+        appended: str | None = None
+        resolved = instruction
+        if admitted:
+            candidates, order, laps = self._propose(instruction, task_sig, clock)
+            checks, chosen = self._decide(task, task_sig, candidates, order)
+            laps["check_ns"] = clock.lap()
+        if chosen is not None:
+            entry = self.memory.by_id(order[chosen - 1])
+            if self.config.method == "raw_append":
+                appended = entry.raw_plan
+                resolved = f"{instruction} {appended}"
+            else:
+                capsule = self._capsule(task_sig, entry)
+                # Unrenderable context: u* = l (only comparison methods get here; town's checker
+                # rejects empty contexts first).
+                resolved = capsule.text if capsule else instruction
+        authorized = capsule is not None or appended is not None
+        state: RouteState = "authorized" if authorized else ("rejected" if admitted else "bypass")
+        chosen = chosen if authorized else None
+        prompt = self._render(resolved)
+        base_prompt = self._render(instruction)
+        resolved_sig = capsule.signature if capsule else (task_sig if resolved == instruction else signature(resolved))
+        laps["render_ns"] = clock.lap()
+        route = Route(
+            route_id=f"{self.run_id}-{self._routes:06d}",
+            input_id=input_id,
+            label=label,
+            instruction=instruction,
+            base_prompt=base_prompt,
+            base_prompt_sha256=sha256_text(base_prompt),
+            method=self.config.method,  # type: ignore[arg-type]
+            admitted=admitted,
+            task=task,
+            task_signature=task_sig,
+            candidates=candidates,
+            order=order,
+            checks=checks,
+            state=state,
+            authorized_rank=chosen,
+            authorized_entry_id=order[chosen - 1] if chosen else None,
+            capsule=capsule,
+            appended_text=appended,
+            resolved_instruction=resolved,
+            resolved_instruction_sha256=sha256_text(resolved),
+            resolved_prompt=prompt,
+            resolved_prompt_sha256=sha256_text(prompt),
+            signature_preserved=resolved_sig == task_sig,
+            resolved_signature=resolved_sig,
+            budget=Budget(
+                retrievals=int(admitted),
+                scores=sum(c.score is not None for c in candidates),
+                checks=len(checks),
+                renders=int(state == "authorized"),
+                resolutions=1,
+            ),
+            timings=Timings(**laps),
+        )
+        return Resolution(instruction=resolved, prompt=prompt, prompt_sha256=route.resolved_prompt_sha256, state=state, route=route)
+
+    def _propose(
+        self, instruction: str, task_sig: Signature, clock: _Stopwatch
+    ) -> tuple[tuple[Candidate, ...], tuple[str, ...], dict[str, int]]:
+        """One retrieval of K candidates, their score components, and the inspection order."""
+        assert self.encoder is not None and self._index is not None
+        laps = {"encode_ns": 0, "retrieve_ns": 0, "score_ns": 0}
+        query = self.encoder.encode([instruction])[0]
+        laps["encode_ns"] = clock.lap()
+        hits = self._index.search(query, self.config.top_k)
+        laps["retrieve_ns"] = clock.lap()
+        scoring = self.config.method in RERANKING_METHODS
+        candidates = []
+        for clip_rank, (entry_id, similarity) in enumerate(hits, start=1):
+            context = self._contexts[entry_id]
+            comps = components(task_sig, context, float(similarity), clip_rank)
+            candidates.append(self._candidate(entry_id, comps, context, score(comps, self.config.coefficients) if scoring else None))
+        if scoring:
+            positions = rerank([(c.score or 0.0, c.clip_rank) for c in candidates])
+            order = tuple(candidates[i].entry_id for i in positions)
+        else:
+            order = tuple(c.entry_id for c in candidates)
+        laps["score_ns"] = clock.lap()
+        return tuple(candidates), order, laps
+
+    def _candidate(self, entry_id: str, c: Components, context: Signature, value: float | None) -> Candidate:
+        return Candidate(
+            entry_id=entry_id,
+            clip_rank=c.clip_rank,
+            similarity=c.s_clip,
+            context=self.memory.by_id(entry_id).context,
+            y_obj=context.obj,
+            y_tgt=context.tgt,
+            m_obj=c.m_obj,
+            m_tgt=c.m_tgt,
+            m_ctx=c.m_ctx,
+            r_obj=c.r_obj,  # type: ignore[arg-type]
+            r_tgt=c.r_tgt,  # type: ignore[arg-type]
+            score=value,
+        )
+
+    def _decide(
+        self, task: TaskParse, task_sig: Signature, candidates: tuple[Candidate, ...], order: tuple[str, ...]
+    ) -> tuple[tuple[Check, ...], int | None]:
+        """`town`: the Top-2 fail-closed cascade. Comparison methods take rank 1 unchecked."""
+        if not order:
+            return (), None
+        if self.config.method != "town":
+            return (), 1
+        by_id = {c.entry_id: c for c in candidates}
+
+        strict = self.config.profile == "strict"
+        # strict renders from the task's own parse, so the capsule (and its signature) is the same
+        # for every candidate: render it once, as text analysis, before inspecting anyone.
+        own = render_capsule(task_sig.obj, task_sig.rel, task_sig.tgt) if strict else None
+        own_sig = signature(own) if own else None
+
+        def reasons_of(entry_id: str) -> tuple[str, ...]:
+            c = by_id[entry_id]
+            comps = Components(c.similarity, c.m_obj, c.m_tgt, c.m_ctx, c.r_obj, c.r_tgt, c.clip_rank)
+            return check_reasons(task, task_sig, self._contexts[entry_id], comps, self.config.profile, own_sig)
+
+        return run_cascade(order, reasons_of, self.config.max_checks)
+
+    def _capsule(self, task_sig: Signature, entry: MemoryEntry) -> Capsule | None:
+        """RenderCapsule: fields from the accepted context (paper) or the task's own parse (strict)."""
+        from_task = self.config.method == "town" and self.config.profile == "strict"
+        fields = task_sig if from_task else self._contexts[entry.id]
+        text = render_capsule(fields.obj, fields.rel, fields.tgt)
+        if text is None:
+            return None
+        return Capsule(
+            object=fields.obj,
+            relation=fields.rel,
+            target=fields.tgt,
+            text=text,
+            fields_from="task" if from_task else "context",
+            signature=signature(text),
+        )

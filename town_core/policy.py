@@ -1,0 +1,71 @@
+"""The frozen-policy wrapper: one resolved prompt per episode, the policy the only actor.
+
+A policy is any object with `policy_id`, `parameter_sha256` and `infer(observation, prompt)`
+(LeRobot- and openpi-style policies fit with a three-line adapter). `PromptLockedPolicy` holds
+the episode's prompt, fixed before the first action, and refuses any other prompt until the
+episode ends; it never edits actions.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from typing import Any, Protocol, runtime_checkable
+
+from schema.errors import PromptLockError
+from schema.hashing import sha256_text
+
+
+@runtime_checkable
+class FrozenPolicy(Protocol):
+    """A policy with fixed parameters, identified by id and parameter hash."""
+
+    policy_id: str
+    parameter_sha256: str
+
+    def infer(self, observation: Mapping[str, Any], prompt: str) -> Sequence[float]:
+        """The action for `observation` under `prompt`."""
+        ...
+
+
+class PromptLockedPolicy:
+    """Wraps a frozen policy so that each episode runs under exactly one prompt."""
+
+    def __init__(self, policy: FrozenPolicy) -> None:
+        self.policy = policy
+        self._prompt: str | None = None
+        self._steps = 0
+
+    @property
+    def prompt(self) -> str | None:
+        """The current episode's prompt, or None between episodes."""
+        return self._prompt
+
+    @property
+    def prompt_sha256(self) -> str | None:
+        """SHA-256 of the current episode's prompt."""
+        return None if self._prompt is None else sha256_text(self._prompt)
+
+    def start_episode(self, prompt: str) -> None:
+        """Fix the prompt for a new episode (resolve it before calling this)."""
+        if self._prompt is not None:
+            raise PromptLockError("an episode is already running; call end_episode() first")
+        self._prompt, self._steps = prompt, 0
+
+    def act(self, observation: Mapping[str, Any], prompt: str | None = None) -> Sequence[float]:
+        """The frozen policy's action under the episode's prompt; a different `prompt` is refused."""
+        if self._prompt is None:
+            raise PromptLockError("no episode is running; call start_episode(prompt) first")
+        if prompt is not None and prompt != self._prompt:
+            raise PromptLockError(
+                f"prompt changed within an episode at step {self._steps}: "
+                f"expected sha256 {sha256_text(self._prompt)[:12]}, got {sha256_text(prompt)[:12]}"
+            )
+        self._steps += 1
+        return self.policy.infer(observation, self._prompt)
+
+    def end_episode(self) -> int:
+        """End the episode; returns its number of steps."""
+        if self._prompt is None:
+            raise PromptLockError("no episode is running")
+        steps, self._prompt, self._steps = self._steps, None, 0
+        return steps
