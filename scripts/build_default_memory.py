@@ -97,19 +97,29 @@ def main(argv: list[str] | None = None) -> int:
     for task in read_originals(args.libero_dir, EXTRA_SUITE):
         if sum(1 for e in entries if e["source"]["suite"] == EXTRA_SUITE) == EXTRA_COUNT:  # type: ignore[index]
             break
-        if task["eval_instruction"] in seen or context_for(task) is None or parse_task(str(task["eval_instruction"])).issues:
+        if (
+            task["eval_instruction"] in seen
+            or context_for(task) is None
+            or parse_task(str(task["eval_instruction"])).issues
+        ):
             continue
         seen.add(task["eval_instruction"])
         entries.append(entry(task))
     if len(entries) != 48:
         print(f"expected 48 entries, built {len(entries)}", file=sys.stderr)
         return 1
-    memory = {"format": "town-memory", "version": 1, "license": LICENSE,
-              "description": "TOWN-VLA default memory: 48 LIBERO demonstrations.", "entries": entries}
+    memory = {
+        "format": "town-memory",
+        "version": 1,
+        "license": LICENSE,
+        "description": "TOWN-VLA default memory: 48 LIBERO demonstrations.",
+        "entries": entries,
+    }
     (OUT / "default_memory.json").write_text(json.dumps(memory, indent=1, ensure_ascii=False) + "\n", encoding="utf-8")
     tasks = [
         {"suite": t["suite"], "task": t["task"], "instruction": t["eval_instruction"], "goal": t["goal"]}
-        for s in (*SUITES, EXTRA_SUITE) for t in read_originals(args.libero_dir, s)
+        for s in (*SUITES, EXTRA_SUITE)
+        for t in read_originals(args.libero_dir, s)
     ]
     (OUT / "libero_tasks.jsonl").write_text(
         "".join(json.dumps(t, ensure_ascii=False) + "\n" for t in tasks), encoding="utf-8"

@@ -7,7 +7,7 @@ its batch (padding changes the matrix shapes, hence the BLAS kernels) and on tor
 1e-16 and vanish when rounded to float32, so a vector is, in practice, a function of its text and
 the weights alone, and a trace can be re-encoded later and compared byte for byte. This is not a
 mathematical guarantee: a float64 difference can in principle straddle a float32 rounding boundary,
-with a probability of order 1e-8 per component.
+with a probability of order 1e-9 per component.
 
 Heavy imports (torch, sentence_transformers, open_clip) happen inside constructors so that
 importing `town_core` stays fast.
@@ -18,6 +18,7 @@ from __future__ import annotations
 import functools
 import os
 import pickle
+import struct
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Protocol
@@ -40,15 +41,20 @@ MINILM_DIM = 384
 MINILM_WEIGHTS = "model.safetensors"
 OPEN_CLIP_PREFIX = "open_clip:"
 DEFAULT_BATCH_SIZE = 64
-# Exceptions that torch.load / safetensors / load_state_dict raise on a bad checkpoint file.
+# What torch.load (weights-only unpickler), safetensors and load_state_dict raise on a bad file;
+# the list comes from fuzzing a real checkpoint (random bytes, truncations, wrong contents).
+# Bit flips inside tensor data load silently: only the weights' SHA-256 catches those.
 _CHECKPOINT_FAILURES: tuple[type[BaseException], ...] = (
     OSError,
     RuntimeError,
     EOFError,
     pickle.UnpicklingError,
     ValueError,
-    KeyError,
+    LookupError,
+    TypeError,
+    AttributeError,
     StopIteration,
+    struct.error,
 )
 
 

@@ -15,13 +15,13 @@ import uuid
 from dataclasses import dataclass
 from importlib.metadata import version
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from schema.constants import SCHEMA_VERSION
 from schema.errors import DataError
 from schema.hashing import sha256_text
-from schema.io import TraceWriter
 from schema.records import (
     Budget,
     Candidate,
@@ -44,6 +44,9 @@ from town_core.memory import Memory, MemoryEntry, load_memory
 from town_core.parser import parse_context, parse_task, signature, task_signature
 from town_core.render import prompt_renderer, render_capsule
 from town_core.score import Components, components, rerank, score
+
+if TYPE_CHECKING:
+    from schema.io import TraceWriter
 
 
 class InstructionError(DataError):
@@ -120,6 +123,8 @@ class TownInterface:
 
     def open_trace(self, path: str | Path) -> TraceWriter:
         """A trace writer for this interface's routes, headed by its run header."""
+        from schema.io import TraceWriter
+
         return TraceWriter(path, self.header)
 
     def resolve(self, instruction: str, *, label: str | None = None, input_id: str | None = None) -> Resolution:
@@ -200,7 +205,9 @@ class TownInterface:
             ),
             timings=Timings(**laps),
         )
-        return Resolution(instruction=resolved, prompt=prompt, prompt_sha256=route.resolved_prompt_sha256, state=state, route=route)
+        return Resolution(
+            instruction=resolved, prompt=prompt, prompt_sha256=route.resolved_prompt_sha256, state=state, route=route
+        )
 
     def _propose(
         self, instruction: str, task_sig: Signature, clock: _Stopwatch
@@ -217,7 +224,9 @@ class TownInterface:
         for clip_rank, (entry_id, similarity) in enumerate(hits, start=1):
             context = self._contexts[entry_id]
             comps = components(task_sig, context, float(similarity), clip_rank)
-            candidates.append(self._candidate(entry_id, comps, context, score(comps, self.config.coefficients) if scoring else None))
+            candidates.append(
+                self._candidate(entry_id, comps, context, score(comps, self.config.coefficients) if scoring else None)
+            )
         if scoring:
             positions = rerank([(c.score or 0.0, c.clip_rank) for c in candidates])
             order = tuple(candidates[i].entry_id for i in positions)

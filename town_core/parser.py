@@ -29,7 +29,7 @@ ARTICULATED = frozenset(
 )
 NEGATIONS = frozenset(
     {"not", "dont", "never", "no", "avoid", "without", "except", "instead", "nor", "cannot", "cant", "wont",
-     "shouldnt", "dont", "stop", "neither", "isnt", "arent", "doesnt"}
+     "shouldnt", "stop", "neither", "isnt", "arent", "doesnt"}
 )  # fmt: skip
 MULTI_OBJECT = frozenset({"both", "all", "each", "every", "two", "three", "pair", "them", "they", "these", "those"})
 PRONOUNS = frozenset(
@@ -43,8 +43,25 @@ CLAUSE_WORDS = frozenset(
      "for", "to", "so", "when", "while", "because", "if", "or", "but", "as", "labeled", "labelled", "used"}
 )  # fmt: skip
 # Sequencing and manner words that, after a target, change or extend the task ("... basket first").
-SEQUENCING = frozenset({"first", "next", "later", "then", "afterwards", "after", "before", "also", "too", "again",
-                        "instead", "finally", "last", "until", "unless"})
+SEQUENCING = frozenset(
+    {
+        "first",
+        "next",
+        "later",
+        "then",
+        "afterwards",
+        "after",
+        "before",
+        "also",
+        "too",
+        "again",
+        "instead",
+        "finally",
+        "last",
+        "until",
+        "unless",
+    }
+)
 # Tokens allowed between the place verb's pronoun and the relation ("set it down on ...").
 PARTICLES = frozenset({"down", "back", "carefully", "gently"})
 TRAILING_POLITENESS = (("thank", "you"), ("for", "me"), ("please",), ("thanks",), ("now",))
@@ -161,7 +178,9 @@ def parse_task(text: str) -> TaskParse:
         issues.append("multi_task")
     y = _strip_trailing_politeness(y)
     issues += _object_issues(x) + _target_issues(y)
-    return TaskParse(obj=phrase(" ".join(x)), rel=rel, tgt=phrase(" ".join(y)), template=template, issues=_dedupe(issues))
+    return TaskParse(
+        obj=phrase(" ".join(x)), rel=rel, tgt=phrase(" ".join(y)), template=template, issues=_dedupe(issues)
+    )
 
 
 def _fallback(words: list[str], first: int | None, issues: list[str]) -> TaskParse:

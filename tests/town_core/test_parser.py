@@ -31,7 +31,8 @@ def test_clean_pick_and_place(text: str, sig: tuple[str, str, str], template: st
 
 
 UNREPRESENTABLE = [
-    ("two tasks", "put the white mug on the left plate and put the yellow and white mug on the right plate", "multi_task"),
+    ("two tasks", "put the white mug on the left plate and put the yellow and white mug on the right plate",
+     "multi_task"),
     ("task then articulation", "put the black bowl in the bottom drawer of the cabinet and close it", "multi_task"),
     ("drawer", "put the black bowl in the top drawer of the cabinet", "articulated"),
     ("appliance", "put the yellow and white mug in the microwave", "articulated"),

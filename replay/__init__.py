@@ -1,0 +1,1 @@
+"""Deterministic replay of episodes: see the replay issue. Importable placeholder."""
