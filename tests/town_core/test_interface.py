@@ -7,10 +7,9 @@ from collections.abc import Callable
 import pytest
 
 from schema.hashing import sha256_text
+from tests.helpers import make_memory
 from town_core.interface import TownInterface
 from town_core.render import prompt_renderer
-
-from tests.helpers import make_memory
 
 MakeTown = Callable[..., TownInterface]
 PAPER_BASE = "Place the black bowl on the plate."
@@ -85,7 +84,9 @@ STRICT_VS_PAPER = [
 ]  # fmt: skip
 
 
-@pytest.mark.parametrize(("text", "strict", "paper"), [r[1:] for r in STRICT_VS_PAPER], ids=[r[0] for r in STRICT_VS_PAPER])
+@pytest.mark.parametrize(
+    ("text", "strict", "paper"), [r[1:] for r in STRICT_VS_PAPER], ids=[r[0] for r in STRICT_VS_PAPER]
+)
 def test_strict_and_paper_on_the_same_inputs(make_town: MakeTown, text: str, strict: str, paper: str) -> None:
     s, p = make_town(profile="strict").resolve(text), make_town(profile="paper").resolve(text)
     assert (s.state, p.state) == (strict, paper)
