@@ -18,6 +18,7 @@ from schema.errors import (
     UsageError,
 )
 from schema.hashing import canonical_json, sha256_bytes, sha256_file, sha256_json, sha256_text
+from schema.io import RawMessage, Record, TraceContents, TraceWriter, iter_trace, read_trace
 from schema.records import (
     ANY_RECORD,
     AdmissionInfo,
@@ -58,6 +59,8 @@ __all__ = [
     "MemoryInfo",
     "PolicyInfo",
     "PromptLockError",
+    "RawMessage",
+    "Record",
     "Route",
     "RunHeader",
     "SchemaVersionError",
@@ -65,13 +68,17 @@ __all__ = [
     "Step",
     "TaskParse",
     "Timings",
+    "TraceContents",
     "TownError",
     "TraceEnd",
     "TraceError",
     "TraceTruncatedError",
+    "TraceWriter",
     "UnknownNameError",
     "UsageError",
     "canonical_json",
+    "iter_trace",
+    "read_trace",
     "sha256_bytes",
     "sha256_file",
     "sha256_json",

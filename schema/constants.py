@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import Final
+
 # Bump the major number on any change a reader of the previous version would misread.
 SCHEMA_VERSION = "1.0"
 # Readers accept traces whose schema version has this major number.
@@ -21,11 +23,11 @@ TOPIC_END = "/town/end"
 TRACE_GLOB = "*.mcap"
 
 # Stable names of the record kinds, as they appear in each message's `kind` field.
-KIND_RUN = "run_header"
-KIND_ROUTE = "route"
-KIND_STEP = "step"
-KIND_EPISODE = "episode"
-KIND_END = "trace_end"
+KIND_RUN: Final = "run_header"
+KIND_ROUTE: Final = "route"
+KIND_STEP: Final = "step"
+KIND_EPISODE: Final = "episode"
+KIND_END: Final = "trace_end"
 
 TOPIC_BY_KIND = {
     KIND_RUN: TOPIC_RUN,

@@ -29,12 +29,20 @@ class InputRecordError(DataError):
         super().__init__(f"{path}:{line}: field '{field}': {problem}")
 
 
-class MemoryFileError(DataError):
-    """A memory file is unreadable or does not match the memory format."""
+class FileFieldError(DataError):
+    """A data file (memory, manifest) is unreadable or one of its fields is wrong."""
 
     def __init__(self, path: str, field: str, problem: str) -> None:
         self.path, self.field, self.problem = path, field, problem
         super().__init__(f"{path}: field '{field}': {problem}")
+
+
+class MemoryFileError(FileFieldError):
+    """A memory file is unreadable or does not match the memory format."""
+
+
+class ManifestFileError(FileFieldError):
+    """A routing manifest file is unreadable or does not match the manifest format."""
 
 
 class TraceError(DataError):

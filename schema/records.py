@@ -5,6 +5,9 @@ then one `TraceEnd`. Every record carries `seq`, its position in the file (0 for
 consecutive after it; the writer stamps it, so records built in memory carry 0 until written),
 so that a removed, duplicated or reordered record is noticed; `TraceEnd` repeats the per-kind
 counts. JSON Schemas of these models are generated, never written by hand.
+
+Each field's description is the attribute docstring under it (`use_attribute_docstrings`), so
+that it reaches the generated JSON Schemas and docs/trace-schema.md.
 """
 
 from __future__ import annotations
@@ -15,14 +18,15 @@ from pydantic import BaseModel, ConfigDict, Field, TypeAdapter
 
 from schema.constants import KIND_END, KIND_EPISODE, KIND_ROUTE, KIND_RUN, KIND_STEP
 
-Sha256 = Annotated[str, Field(pattern=r"^[0-9a-f]{64}$", description="lower-case hex SHA-256")]
+# No `description` here: an annotated description would override the field's own docstring.
+Sha256 = Annotated[str, Field(pattern=r"^[0-9a-f]{64}$")]
 RouteState = Literal["bypass", "rejected", "authorized"]
 Profile = Literal["paper", "strict"]
 MethodName = Literal["base", "raw_append", "capsule_top1", "reranked", "town"]
 
 
 class _Record(BaseModel):
-    model_config = ConfigDict(frozen=True, extra="forbid")
+    model_config = ConfigDict(frozen=True, extra="forbid", use_attribute_docstrings=True)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -31,79 +35,113 @@ class _Record(BaseModel):
 
 
 class Coefficients(_Record):
-    """The frozen compatibility-score coefficients (paper Eq. 5)."""
+    """The frozen compatibility-score coefficients (paper Eq. 5).
+
+    s(h, x) = alpha_clip s_clip + alpha_obj m_obj + alpha_tgt m_tgt + alpha_ctx m_ctx
+    - lambda_obj r_obj - lambda_tgt r_tgt - eta rank_clip.
+    """
 
     alpha_clip: float = 1.0
+    """Weight of the encoder similarity s_clip."""
     alpha_obj: float = 2.0
+    """Weight of the object overlap m_obj."""
     alpha_tgt: float = 1.5
+    """Weight of the target overlap m_tgt."""
     alpha_ctx: float = 0.8
+    """Weight of the whole-context overlap m_ctx."""
     lambda_obj: float = 0.6
+    """Penalty for an object mismatch (r_obj = 1)."""
     lambda_tgt: float = 0.4
+    """Penalty for a target mismatch (r_tgt = 1)."""
     eta: float = 0.01
+    """Penalty per position of clip rank (rank_clip)."""
 
 
 class EncoderInfo(_Record):
     """Which text encoder embedded instructions and memory descriptions."""
 
-    # Registry id with its configuration, e.g. "minilm:all-MiniLM-L6-v2" or "open_clip:ViT-B-32".
     encoder_id: str
-    # SHA-256 of the weight file(s) as loaded.
+    """Registry id with its configuration, e.g. "minilm:all-MiniLM-L6-v2" or "open_clip:ViT-B-32"."""
     weights_sha256: Sha256
-    # Embedding dimension.
+    """SHA-256 of the weight file(s) as loaded."""
     dim: int = Field(gt=0)
+    """Embedding dimension."""
 
 
 class MemoryInfo(_Record):
     """The frozen memory the run retrieved from."""
 
-    # Content hash: SHA-256 of the canonical JSON of the memory's entries.
     sha256: Sha256
+    """Content hash: SHA-256 of the canonical JSON of the memory's entries."""
     entries: int = Field(ge=0)
-    # Where the run loaded it from, for humans; the hash is what identifies it.
+    """Number of entries in the memory."""
     source: str
+    """Where the run loaded it from, for humans; the hash is what identifies it."""
 
 
 class AdmissionInfo(_Record):
     """The admission gate g and, for `task_prior`, its frozen manifest."""
 
     gate: Literal["always_on", "task_prior"]
+    """`always_on` runs the slow path for every route; `task_prior` looks label z up in the manifest."""
     manifest_name: str | None = None
+    """Name of the routing manifest (task_prior only)."""
     manifest_sha256: Sha256 | None = None
-    # Labels z whose episodes invoke the slow path (task_prior only).
+    """SHA-256 of the canonical JSON of the manifest (task_prior only)."""
     allow: tuple[str, ...] = ()
-    # Labels z whose episodes bypass it (task_prior only).
+    """Labels z whose episodes invoke the slow path (task_prior only)."""
     skip: tuple[str, ...] = ()
+    """Labels z whose episodes bypass it (task_prior only)."""
 
 
 class PolicyInfo(_Record):
     """The frozen policy that is the sole source of actions in executed episodes."""
 
     policy_id: str
+    """Registry id of the policy."""
     parameter_sha256: Sha256
+    """SHA-256 of the policy's parameters as loaded."""
 
 
 class RunHeader(_Record):
     """First record of every trace file: everything needed to recompute a route."""
 
     kind: Literal["run_header"] = KIND_RUN
+    """Record kind tag."""
     seq: Literal[0] = 0
+    """Position in the file: the header is always record 0."""
     schema_version: str
+    """Trace schema version "major.minor"; readers refuse another major."""
     software_version: str
+    """Version of the `town` software that wrote the file."""
     run_id: str
-    # Index of this file among the run's shards (0 for a single-file run).
+    """Id of the run, shared by all its shards."""
     shard: int = Field(default=0, ge=0)
+    """Index of this file among the run's shards (0 for a single-file run)."""
     created_unix_ns: int
+    """When the file was created, in nanoseconds since the Unix epoch."""
     method: MethodName
+    """Prompt-authority method every route of the run used."""
     profile: Profile
+    """Checker profile: `paper` or `strict` (adds task-issue and signature checks)."""
     renderer: Literal["openvla-oft", "pi05", "identity"]
+    """Prompt renderer P that turned resolved instructions into policy prompts."""
     top_k: int = Field(gt=0)
+    """Number of memory entries retrieved per admitted route."""
     max_checks: int = Field(gt=0)
+    """Most hard-checker inspections per route."""
     coefficients: Coefficients
+    """Compatibility-score coefficients."""
     encoder: EncoderInfo | None
+    """Text encoder; None when the method retrieves nothing."""
     memory: MemoryInfo | None
+    """Memory retrieved from; None when the method retrieves nothing."""
     admission: AdmissionInfo
+    """Admission gate."""
     policy: PolicyInfo | None = None
+    """Policy of the executed episodes; None when the run executed none."""
     mujoco_version: str | None = None
+    """MuJoCo version of a simulated backend, if one ran."""
 
 
 # ---------------------------------------------------------------------------------------------
@@ -115,136 +153,188 @@ class Signature(_Record):
     """sig(u) = (c_obj, c_rel, c_tgt) after normalisation and the relation-alias map."""
 
     obj: str
+    """Canonical object c_obj."""
     rel: str
+    """Canonical relation c_rel."""
     tgt: str
+    """Canonical target c_tgt."""
 
 
 class TaskParse(_Record):
     """ParseTask(l): the task's object and target phrases, and what the parser could not represent."""
 
-    # Normalised object phrase x_obj ("" when none was found).
     obj: str
-    # Canonical relation ("" when none was found).
+    """Normalised object phrase x_obj ("" when none was found)."""
     rel: str
-    # Normalised target phrase x_tgt ("" when none was found).
+    """Canonical relation ("" when none was found)."""
     tgt: str
-    # Which fixed template matched: "pick_place", "place", "fallback" or "none".
+    """Normalised target phrase x_tgt ("" when none was found)."""
     template: str
-    # Named reasons the capsule template cannot represent the instruction faithfully
-    # (e.g. "multi_task", "articulated", "object_clause"); empty when it can.
+    """Which fixed template matched: "pick_place", "place", "fallback" or "none"."""
     issues: tuple[str, ...] = ()
+    """Named reasons the capsule template cannot represent the instruction faithfully
+    (e.g. "multi_task", "articulated", "object_clause"); empty when it can."""
 
 
 class ContextFields(_Record):
     """A memory entry's structured context, as stored."""
 
     object: str
+    """Object field, verbatim."""
     relation: str
+    """Relation field, verbatim."""
     target: str
+    """Target field, verbatim."""
 
 
 class Candidate(_Record):
     """One retrieved memory entry with the components of its compatibility score."""
 
     entry_id: str
-    # 1-based position in the encoder's similarity order (rank_clip).
+    """Id of the memory entry."""
     clip_rank: int = Field(ge=1)
-    # Inner product of normalised embeddings (s_clip).
+    """1-based position in the encoder's similarity order (rank_clip)."""
     similarity: float
+    """Inner product of normalised embeddings (s_clip)."""
     context: ContextFields
-    # ParseContext(h) = (y_obj, y_tgt), normalised.
+    """The entry's stored context h."""
     y_obj: str
+    """ParseContext(h) = (y_obj, y_tgt), normalised: the object."""
     y_tgt: str
+    """ParseContext(h), normalised: the target."""
     m_obj: float
+    """Jaccard overlap of the task's object with the context's."""
     m_tgt: float
+    """Jaccard overlap of the task's target with the context's."""
     m_ctx: float
+    """Jaccard overlap of the whole task context string with the entry's."""
     r_obj: Literal[0, 1]
+    """1 when the context names an object with zero overlap with the task's (object mismatch)."""
     r_tgt: Literal[0, 1]
-    # The compatibility score s(h, x); None when the method does not score.
+    """1 when the context names a target with zero overlap with the task's (target mismatch)."""
     score: float | None
+    """The compatibility score s(h, x); None when the method does not score."""
 
 
 class Check(_Record):
     """One hard-checker inspection of a reranked candidate."""
 
-    # 1-based position in the reranked order.
     rank: int = Field(ge=1)
+    """1-based position in the reranked order."""
     entry_id: str
+    """Id of the inspected memory entry."""
     eligible: bool
-    # Named conflict reasons R(h, l); eligible iff empty.
+    """Whether the entry may authorize a capsule: true iff `reasons` is empty."""
     reasons: tuple[str, ...]
+    """Named conflict reasons R(h, l); eligible iff empty."""
 
 
 class Capsule(_Record):
     """The canonical instruction `put <object> <relation> <target>` and where its fields came from."""
 
     object: str
+    """Object field of the capsule."""
     relation: str
+    """Relation field of the capsule."""
     target: str
+    """Target field of the capsule."""
     text: str
-    # "context" (paper: fields from the accepted entry) or "task" (strict: from the task's own parse).
+    """The rendered capsule instruction."""
     fields_from: Literal["context", "task"]
+    """"context" (paper: fields from the accepted entry) or "task" (strict: from the task's own parse)."""
     signature: Signature
+    """sig of the capsule text."""
 
 
 class Budget(_Record):
     """How much slow-path work the route did (I3)."""
 
     retrievals: int = Field(ge=0)
+    """Memory retrievals made."""
     scores: int = Field(ge=0)
+    """Compatibility scores computed."""
     checks: int = Field(ge=0)
+    """Hard-checker inspections made."""
     renders: int = Field(ge=0)
+    """Capsules rendered."""
     resolutions: int = Field(ge=0)
+    """Prompt resolutions made."""
 
 
 class Timings(_Record):
     """Wall-clock nanoseconds per stage; informative only, never part of a decision."""
 
     encode_ns: int = 0
+    """Encoding the instruction."""
     retrieve_ns: int = 0
+    """Retrieving candidates from the memory."""
     score_ns: int = 0
+    """Scoring and reranking candidates."""
     check_ns: int = 0
+    """Running the hard checker."""
     render_ns: int = 0
+    """Rendering the capsule and the prompt."""
 
 
 class Route(_Record):
     """One prompt-authority decision: inputs, proposals, checks, and the resolved prompt."""
 
     kind: Literal["route"] = KIND_ROUTE
+    """Record kind tag."""
     seq: int = Field(default=0, ge=0)
+    """Position in the file, stamped by the writer."""
     route_id: str
-    # The caller's id for this input, if it gave one.
+    """Id of the route, unique within the run."""
     input_id: str | None
-    # Benchmark label z (oracle admission only).
+    """The caller's id for this input, if it gave one."""
     label: str | None
+    """Benchmark label z (oracle admission only)."""
     instruction: str
+    """The task instruction l, exactly as received."""
     base_prompt: str
+    """The prompt the renderer makes from the unmodified instruction."""
     base_prompt_sha256: Sha256
+    """SHA-256 of the UTF-8 bytes of `base_prompt`."""
     method: MethodName
+    """Prompt-authority method of this route."""
     admitted: bool
+    """Whether the admission gate g let the route run the slow path."""
     task: TaskParse
+    """ParseTask(l)."""
     task_signature: Signature
-    # Retrieved candidates in clip-rank order.
+    """sig(l)."""
     candidates: tuple[Candidate, ...]
-    # Entry ids in inspection order (reranked for town/reranked, clip order otherwise).
+    """Retrieved candidates in clip-rank order."""
     order: tuple[str, ...]
+    """Entry ids in inspection order (reranked for town/reranked, clip order otherwise)."""
     checks: tuple[Check, ...]
+    """Hard-checker inspections, in the order they were made."""
     state: RouteState
-    # 1-based rank in `order` of the candidate that rendered the prompt (j*), if any.
+    """`bypass` (slow path not run), `rejected` (no candidate authorized) or `authorized`."""
     authorized_rank: int | None
+    """1-based rank in `order` of the candidate that rendered the prompt (j*), if any."""
     authorized_entry_id: str | None
+    """Entry id of that candidate, if any."""
     capsule: Capsule | None
-    # Raw text appended to the instruction (raw_append only).
+    """The capsule that candidate authorized, if any."""
     appended_text: str | None = None
+    """Raw text appended to the instruction (raw_append only)."""
     resolved_instruction: str
+    """The instruction u* the policy was prompted with."""
     resolved_instruction_sha256: Sha256
+    """SHA-256 of the UTF-8 bytes of `resolved_instruction`."""
     resolved_prompt: str
+    """The exact prompt the policy received: the renderer's output for u*."""
     resolved_prompt_sha256: Sha256
-    # sig(u*) == sig(l); False marks an authorized route that changed the task (W1).
+    """SHA-256 of the UTF-8 bytes of `resolved_prompt`."""
     signature_preserved: bool
+    """sig(u*) == sig(l); False marks an authorized route that changed the task (W1)."""
     resolved_signature: Signature
+    """sig(u*)."""
     budget: Budget
+    """Slow-path work done."""
     timings: Timings
+    """Per-stage wall-clock times."""
 
 
 # ---------------------------------------------------------------------------------------------
@@ -256,44 +346,71 @@ class Step(_Record):
     """One control step of an executed episode."""
 
     kind: Literal["step"] = KIND_STEP
+    """Record kind tag."""
     seq: int = Field(default=0, ge=0)
+    """Position in the file, stamped by the writer."""
     episode_id: str
+    """Episode the step belongs to."""
     route_id: str
+    """Route whose resolved prompt the episode ran under."""
     t: int = Field(ge=0)
+    """0-based index of the step within its episode."""
     prompt_sha256: Sha256
+    """SHA-256 of the UTF-8 bytes of the prompt the policy received at this step."""
     action: tuple[float, ...]
+    """The action executed."""
     state_sha256: Sha256
-    # policy_id of the generator of this action.
+    """SHA-256 of the observed state the action was computed from."""
     generator: str
+    """policy_id of the generator of this action."""
     generator_sha256: Sha256
+    """Parameter SHA-256 of the generator."""
 
 
 class Episode(_Record):
     """An executed episode: where it ran, from which initial state, and its outcome."""
 
     kind: Literal["episode"] = KIND_EPISODE
+    """Record kind tag."""
     seq: int = Field(default=0, ge=0)
+    """Position in the file, stamped by the writer."""
     episode_id: str
+    """Id of the episode, unique within the run."""
     route_id: str
+    """Route whose resolved prompt the episode ran under."""
     backend: str
+    """Execution backend (simulator or robot) that ran the episode."""
     suite: str | None = None
+    """Benchmark suite, if any."""
     task: str | None = None
+    """Benchmark task name, if any."""
     axis: str | None = None
+    """Benchmark perturbation axis, if any."""
     cell: str | None = None
+    """Benchmark cell, if any."""
     seed: int | None = None
+    """Seed of the episode's initial state, if any."""
     initial_state_sha256: Sha256 | None = None
+    """SHA-256 of the initial state, if the backend exposes it."""
     steps: int = Field(ge=0)
+    """Number of control steps executed."""
     success: bool | None = None
+    """Whether the task succeeded; None when not judged."""
 
 
 class TraceEnd(_Record):
     """Last record of a complete file: counts by kind, so removals and additions are noticed."""
 
     kind: Literal["trace_end"] = KIND_END
+    """Record kind tag."""
     seq: int = Field(default=0, ge=0)
+    """Position in the file, stamped by the writer."""
     routes: int = Field(ge=0)
+    """Number of `Route` records in the file."""
     steps: int = Field(ge=0)
+    """Number of `Step` records in the file."""
     episodes: int = Field(ge=0)
+    """Number of `Episode` records in the file."""
 
 
 AnyRecord = Annotated[RunHeader | Route | Step | Episode | TraceEnd, Field(discriminator="kind")]

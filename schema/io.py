@@ -1,0 +1,527 @@
+"""Writing and reading `town` trace files: MCAP, one compact JSON message per record.
+
+Writing: `TraceWriter` stamps `seq` (header 0, then consecutive) and flushes a complete zstd
+chunk every `flush_every` records, so a process killed even by SIGKILL leaves a file whose
+flushed records all read back; such a file lacks the `TraceEnd` and the MCAP footer. A flush
+reaches the operating system, not the disk: it survives a killed process, not a power cut.
+
+Reading: `iter_trace` streams records in one pass (flat memory) and raises a `TraceError`
+subclass at the first damage, after yielding every record before it. Messages are one line:
+`<path>: <where>: <problem>`, where `<where>` is `byte N` for damage to the MCAP container,
+`record I (<topic>, seq S)` for a bad message (I counts messages from 0, S is the MCAP
+sequence), or `end of file`. `iter_trace` checks the container, the topics, the order
+header-first / end-last, the schema version, and each record against its model; that `seq`
+values are consecutive and `TraceEnd` counts match is the verifier's job.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import struct
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass
+from types import TracebackType
+from typing import IO, Any, Literal, NamedTuple, TypeAlias, TypeVar, cast, overload
+
+import zstandard
+from mcap.exceptions import McapError
+from mcap.records import Channel, Chunk, Footer, Header, McapRecord, Message, Schema
+from mcap.stream_reader import CRCValidationError, StreamReader, breakup_chunk
+from mcap.writer import LIBRARY_IDENTIFIER, CompressionType, Writer
+from pydantic import ValidationError
+
+from schema.constants import (
+    KIND_BY_TOPIC,
+    KIND_END,
+    KIND_EPISODE,
+    KIND_ROUTE,
+    KIND_RUN,
+    KIND_STEP,
+    MCAP_PROFILE,
+    MESSAGE_ENCODING,
+    SCHEMA_ENCODING,
+    SCHEMA_MAJOR,
+    TOPIC_BY_KIND,
+    TOPIC_RUN,
+)
+from schema.errors import SchemaVersionError, TraceError, TraceTruncatedError
+from schema.export import record_json_schema, schema_name
+from schema.records import Episode, Route, RunHeader, Step, TraceEnd
+
+Record: TypeAlias = RunHeader | Route | Step | Episode | TraceEnd
+BodyRecord = TypeVar("BodyRecord", bound=Route | Step | Episode)
+StrPath: TypeAlias = str | os.PathLike[str]
+
+MCAP_MAGIC = b"\x89MCAP0\r\n"
+_MODELS: dict[str, type[Record]] = {
+    KIND_RUN: RunHeader,
+    KIND_ROUTE: Route,
+    KIND_STEP: Step,
+    KIND_EPISODE: Episode,
+    KIND_END: TraceEnd,
+}
+# What damaged MCAP bytes raise inside the mcap library; anything else is a bug, not bad data.
+_CONTAINER_ERRORS = (
+    McapError,
+    CRCValidationError,
+    zstandard.ZstdError,
+    struct.error,
+    UnicodeDecodeError,
+    EOFError,
+)
+_VERSION = re.compile(r"([0-9]+)\.[0-9]+")
+
+
+def _json_bytes(value: Any) -> bytes:
+    return json.dumps(value, ensure_ascii=False, separators=(",", ":"), allow_nan=False).encode("utf-8")
+
+
+class TraceWriter:
+    """Writes one trace file: the header at construction, records by `write`, `TraceEnd` at `close`.
+
+    As a context manager it closes the trace on a normal exit; on an exception it calls `abort`,
+    so that a run that failed can never pass for a complete one.
+    """
+
+    def __init__(self, path: StrPath, header: RunHeader, *, flush_every: int = 1) -> None:
+        if flush_every < 1:
+            raise ValueError(f"flush_every must be >= 1, got {flush_every}")
+        self._path = os.fspath(path)
+        self._flush_every = flush_every
+        self._counts = {KIND_ROUTE: 0, KIND_STEP: 0, KIND_EPISODE: 0}
+        self._next_seq = 0
+        self._unflushed = 0
+        self._closed = False
+        # Open for the writer's lifetime, not a block: closed by close() or abort().
+        self._file = open(self._path, "wb")  # noqa: SIM115
+        try:
+            # The data-section CRC also covers chunk headers and indexes, which chunk CRCs do not.
+            self._mcap = Writer(self._file, compression=CompressionType.ZSTD, enable_data_crcs=True)
+            library = f"town {header.software_version} ({LIBRARY_IDENTIFIER})"
+            self._mcap.start(profile=MCAP_PROFILE, library=library)
+            self._channels: dict[str, int] = {}
+            for kind, topic in TOPIC_BY_KIND.items():
+                schema_data = _json_bytes(record_json_schema(kind))
+                schema_id = self._mcap.register_schema(schema_name(kind), SCHEMA_ENCODING, schema_data)
+                self._channels[kind] = self._mcap.register_channel(topic, MESSAGE_ENCODING, schema_id)
+            self._emit(header)
+            self.flush()
+        except BaseException:
+            self._file.close()
+            raise
+
+    @property
+    def path(self) -> str:
+        """The file being written."""
+        return self._path
+
+    @property
+    def closed(self) -> bool:
+        """True after `close` or `abort`."""
+        return self._closed
+
+    @property
+    def records_written(self) -> int:
+        """Records written so far, the header included: the `seq` the next record gets."""
+        return self._next_seq
+
+    @property
+    def routes_written(self) -> int:
+        """`Route` records written so far."""
+        return self._counts[KIND_ROUTE]
+
+    @property
+    def steps_written(self) -> int:
+        """`Step` records written so far."""
+        return self._counts[KIND_STEP]
+
+    @property
+    def episodes_written(self) -> int:
+        """`Episode` records written so far."""
+        return self._counts[KIND_EPISODE]
+
+    def write(self, record: BodyRecord) -> BodyRecord:
+        """Append `record` with the next `seq`; returns the stamped copy that was written.
+
+        Raises TypeError for a `RunHeader` or `TraceEnd` (the writer writes those itself),
+        ValueError when closed or when the record holds NaN or an infinity (not JSON).
+        """
+        if not isinstance(record, Route | Step | Episode):
+            raise TypeError(
+                f"TraceWriter.write takes Route, Step or Episode, not {type(record).__name__};"
+                " the writer writes the run header and the trace end itself"
+            )
+        self._require_open()
+        # model_copy keeps the class; mypy resolves its Self on the TypeVar's bound, hence the cast.
+        stamped = cast(BodyRecord, record.model_copy(update={"seq": self._next_seq}))
+        self._emit(stamped)
+        self._counts[stamped.kind] += 1
+        self._unflushed += 1
+        if self._unflushed >= self._flush_every:
+            self.flush()
+        return stamped
+
+    def flush(self) -> None:
+        """End the current chunk and hand every record written so far to the operating system."""
+        self._require_open()
+        self._mcap.flush()  # type: ignore[no-untyped-call]
+        self._unflushed = 0
+
+    def close(self) -> TraceEnd | None:
+        """Write the `TraceEnd` with the per-kind counts and the MCAP footer; returns the TraceEnd.
+
+        Idempotent: closing a closed (or aborted) writer does nothing and returns None.
+        """
+        if self._closed:
+            return None
+        counts = self._counts
+        routes, steps, episodes = counts[KIND_ROUTE], counts[KIND_STEP], counts[KIND_EPISODE]
+        end = TraceEnd(seq=self._next_seq, routes=routes, steps=steps, episodes=episodes)
+        try:
+            self._emit(end)
+            self._mcap.finish()  # type: ignore[no-untyped-call]
+        finally:
+            self._closed = True
+            self._file.close()
+        return end
+
+    def abort(self) -> None:
+        """Flush what was written and close the file without `TraceEnd` or MCAP footer.
+
+        The file then reads as truncated: every record written before is yielded, then
+        `TraceTruncatedError`. Idempotent.
+        """
+        if self._closed:
+            return
+        try:
+            self._mcap.flush()  # type: ignore[no-untyped-call]
+        finally:
+            self._closed = True
+            self._file.close()
+
+    def __enter__(self) -> TraceWriter:
+        return self
+
+    def __exit__(
+        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
+    ) -> None:
+        if exc_type is None:
+            self.close()
+        else:
+            self.abort()
+
+    def _require_open(self) -> None:
+        if self._closed:
+            raise ValueError(f"{self._path}: the trace writer is closed")
+
+    def _emit(self, record: Record) -> None:
+        try:
+            data = _json_bytes(record.model_dump(mode="json"))
+        except ValueError as exc:
+            raise ValueError(f"{self._path}: cannot write {record.kind} seq {self._next_seq}: {exc}") from exc
+        now = time.time_ns()
+        channel = self._channels[record.kind]
+        self._mcap.add_message(channel, log_time=now, data=data, publish_time=now, sequence=self._next_seq)
+        self._next_seq += 1
+
+
+# ---------------------------------------------------------------------------------------------
+# Reading
+# ---------------------------------------------------------------------------------------------
+
+
+class RawMessage(NamedTuple):
+    """One message as `iter_trace(path, validate=False)` yields it: unchecked against any model."""
+
+    topic: str
+    # The MCAP message sequence (the writer puts the record's `seq` there).
+    seq: int
+    data: dict[str, Any]
+
+
+@dataclass(frozen=True)
+class TraceContents:
+    """A whole trace in memory, as `read_trace` returns it."""
+
+    header: RunHeader
+    routes: tuple[Route, ...]
+    steps: tuple[Step, ...]
+    episodes: tuple[Episode, ...]
+    end: TraceEnd
+
+
+class _Message(NamedTuple):
+    position: int
+    topic: str
+    message_encoding: str
+    schema_encoding: str
+    sequence: int
+    data: bytes
+
+    @property
+    def where(self) -> str:
+        return f"record {self.position} ({self.topic}, seq {self.sequence})"
+
+
+def _one_line(text: str) -> str:
+    return "\\n".join(text.splitlines())
+
+
+def _error(cls: type[TraceError], path: str, where: str, problem: str) -> TraceError:
+    return cls(_one_line(path), _one_line(where), _one_line(problem))
+
+
+def _describe(exc: BaseException) -> str:
+    text = str(exc)
+    return f"{type(exc).__name__}: {text}" if text else type(exc).__name__
+
+
+class _Scanner:
+    """Walks the MCAP container of one open file, yielding its messages with their channel facts."""
+
+    def __init__(self, path: str, handle: IO[bytes], size: int) -> None:
+        self.path, self.handle, self.size = path, handle, size
+        self.schemas: dict[int, Schema] = {}
+        self.channels: dict[int, Channel] = {}
+        self.count = 0
+        self.footer_seen = False
+
+    def messages(self) -> Iterator[_Message]:
+        records = StreamReader(self.handle, emit_chunks=True, validate_crcs=True).records
+        offset = 0
+        while True:
+            try:
+                record = next(records)
+            except StopIteration:
+                break
+            except _CONTAINER_ERRORS as exc:
+                raise self._damage(offset, exc) from exc
+            if isinstance(record, Chunk):
+                try:
+                    inner = breakup_chunk(record, validate_crc=True)
+                except _CONTAINER_ERRORS as exc:
+                    problem = f"corrupted chunk: {_describe(exc)}"
+                    raise _error(TraceError, self.path, f"byte {offset}", problem) from exc
+                for item in inner:
+                    yield from self._accept(item, offset)
+            else:
+                yield from self._accept(record, offset)
+            offset = self.handle.tell()
+        end = self.handle.tell()
+        if end < self.size:
+            problem = f"{self.size - end} unexpected bytes after the MCAP footer"
+            raise _error(TraceError, self.path, f"byte {end}", problem)
+
+    def _damage(self, offset: int, exc: BaseException) -> TraceError:
+        if self.handle.tell() < self.size:
+            return _error(TraceError, self.path, f"byte {offset}", f"corrupted MCAP data: {_describe(exc)}")
+        if self.footer_seen:
+            problem = "file ends inside the closing MCAP magic"
+        elif offset >= self.size:
+            problem = f"file ends after {self.count} records without the MCAP footer"
+        else:
+            problem = f"file ends inside an MCAP record after {self.count} records"
+        problem += "; the writer was killed or the file was cut"
+        return _error(TraceTruncatedError, self.path, f"byte {offset}", problem)
+
+    def _accept(self, record: McapRecord, offset: int) -> Iterator[_Message]:
+        if isinstance(record, Header) and record.profile != MCAP_PROFILE:
+            problem = f"MCAP profile is {record.profile!r}, expected {MCAP_PROFILE!r}: not a town trace"
+            raise _error(TraceError, self.path, f"byte {offset}", problem)
+        if isinstance(record, Schema):
+            self.schemas[record.id] = record
+        elif isinstance(record, Channel):
+            self.channels[record.id] = record
+        elif isinstance(record, Footer):
+            self.footer_seen = True
+        elif isinstance(record, Message):
+            channel = self.channels.get(record.channel_id)
+            if channel is None:
+                where = f"record {self.count} (seq {record.sequence})"
+                problem = f"message on MCAP channel {record.channel_id}, which was never declared"
+                raise _error(TraceError, self.path, where, problem)
+            schema = self.schemas.get(channel.schema_id)
+            schema_encoding = schema.encoding if schema is not None else ""
+            topic, encoding = channel.topic, channel.message_encoding
+            yield _Message(self.count, topic, encoding, schema_encoding, record.sequence, record.data)
+            self.count += 1
+
+
+def _check_magic(path: str, head: bytes) -> None:
+    if head == MCAP_MAGIC:
+        return
+    if not head:
+        raise _error(TraceError, path, "byte 0", "empty file, expected an MCAP trace")
+    if MCAP_MAGIC.startswith(head):
+        problem = f"file ends inside the MCAP magic ({len(head)} of {len(MCAP_MAGIC)} bytes)"
+        raise _error(TraceTruncatedError, path, "byte 0", problem)
+    problem = f"not an MCAP file: starts with {head.hex(' ')}, expected {MCAP_MAGIC.hex(' ')}"
+    raise _error(TraceError, path, "byte 0", problem)
+
+
+def _messages(path: str) -> Iterator[_Message]:
+    try:
+        with open(path, "rb") as handle:
+            size = os.fstat(handle.fileno()).st_size
+            _check_magic(path, handle.read(len(MCAP_MAGIC)))
+            handle.seek(0)
+            yield from _Scanner(path, handle, size).messages()
+    except OSError as exc:
+        raise _error(TraceError, path, "file", f"cannot read: {exc.strerror or exc}") from exc
+
+
+def _check_version(path: str, where: str, data: bytes) -> None:
+    try:
+        value = json.loads(data.decode("utf-8"))
+    except ValueError:
+        return  # not JSON: the model validation reports it
+    version = value.get("schema_version") if isinstance(value, dict) else None
+    if not isinstance(version, str):
+        return
+    match = _VERSION.fullmatch(version)
+    if match is None:
+        problem = f"field 'schema_version': {version!r} is not 'major.minor'"
+        raise _error(SchemaVersionError, path, where, problem)
+    if int(match.group(1)) != SCHEMA_MAJOR:
+        major = match.group(1)
+        problem = f"field 'schema_version': {version!r} has major {major}, this reader reads {SCHEMA_MAJOR}"
+        raise _error(SchemaVersionError, path, where, problem)
+
+
+def _non_json_constants(data: bytes) -> list[str]:
+    """NaN / Infinity tokens, which Python's and pydantic's parsers accept but JSON does not."""
+    if b"NaN" not in data and b"Infinity" not in data:
+        return []
+    found: list[str] = []
+    try:
+        json.loads(data.decode("utf-8"), parse_constant=found.append)
+    except ValueError:
+        return []  # not JSON at all: the model validation reports it
+    return found
+
+
+def _short(value: object) -> str:
+    text = repr(value)
+    return text if len(text) <= 60 else text[:57] + "..."
+
+
+def _validation_problem(kind: str, exc: ValidationError) -> str:
+    errors = exc.errors(include_url=False)
+    first = errors[0]
+    loc = ".".join(str(part) for part in first["loc"])
+    if first["type"] == "json_invalid":
+        problem = str(first["msg"])
+    elif loc == "kind":
+        # The other errors only restate that the record is not of the topic's kind.
+        return f"topic carries a record of kind {_short(first['input'])}, expected {kind!r}"
+    else:
+        found = first.get("input")
+        shown = f" (found {_short(found)})" if isinstance(found, str | int | float | bool) else ""
+        problem = f"field '{loc}': {first['msg']}{shown}" if loc else f"{first['msg']}{shown}"
+    if len(errors) > 1:
+        problem += f" (and {len(errors) - 1} more errors)"
+    return problem
+
+
+def _check_message(path: str, message: _Message, ended: bool) -> str:
+    """Container-to-record checks of one message; returns its record kind."""
+    where = message.where
+    kind = KIND_BY_TOPIC.get(message.topic)
+    if kind is None:
+        known = ", ".join(TOPIC_BY_KIND.values())
+        raise _error(TraceError, path, where, f"unknown topic {message.topic!r}, expected one of {known}")
+    if message.message_encoding != MESSAGE_ENCODING:
+        problem = f"message encoding is {message.message_encoding!r}, expected {MESSAGE_ENCODING!r}"
+        raise _error(TraceError, path, where, problem)
+    if message.schema_encoding != SCHEMA_ENCODING:
+        problem = f"schema encoding is {message.schema_encoding!r}, expected {SCHEMA_ENCODING!r}"
+        raise _error(TraceError, path, where, problem)
+    if message.position == 0 and kind != KIND_RUN:
+        raise _error(TraceError, path, where, f"missing run header: a trace starts with one on {TOPIC_RUN}")
+    if message.position > 0 and kind == KIND_RUN:
+        raise _error(TraceError, path, where, "second run header: a trace has exactly one, as record 0")
+    if ended:
+        raise _error(TraceError, path, where, f"record after the {KIND_END} record, which must be last")
+    constants = _non_json_constants(message.data)
+    if constants:
+        raise _error(TraceError, path, where, f"not JSON: contains {', '.join(sorted(set(constants)))}")
+    return kind
+
+
+def _iter_records(path: str) -> Iterator[Record]:
+    ended = False
+    count = 0
+    for message in _messages(path):
+        kind = _check_message(path, message, ended)
+        if kind == KIND_RUN:
+            _check_version(path, message.where, message.data)
+        try:
+            record = _MODELS[kind].model_validate_json(message.data)
+        except ValidationError as exc:
+            raise _error(TraceError, path, message.where, _validation_problem(kind, exc)) from exc
+        ended = kind == KIND_END
+        count += 1
+        yield record
+    if count == 0:
+        problem = f"no records: a trace starts with a run header on {TOPIC_RUN}"
+        raise _error(TraceError, path, "end of file", problem)
+    if not ended:
+        problem = f"no {KIND_END} record after {count} records; the writer did not close the trace"
+        raise _error(TraceTruncatedError, path, "end of file", problem)
+
+
+def _iter_raw(path: str) -> Iterator[RawMessage]:
+    for message in _messages(path):
+        try:
+            value = json.loads(message.data.decode("utf-8"))
+        except ValueError as exc:
+            raise _error(TraceError, path, message.where, f"invalid JSON: {exc}") from exc
+        if not isinstance(value, dict):
+            problem = f"message is a JSON {type(value).__name__}, expected an object"
+            raise _error(TraceError, path, message.where, problem)
+        yield RawMessage(message.topic, message.sequence, value)
+
+
+@overload
+def iter_trace(path: StrPath, *, validate: Literal[True] = ...) -> Iterator[Record]: ...
+@overload
+def iter_trace(path: StrPath, *, validate: Literal[False]) -> Iterator[RawMessage]: ...
+@overload
+def iter_trace(path: StrPath, *, validate: bool) -> Iterator[Record] | Iterator[RawMessage]: ...
+def iter_trace(path: StrPath, *, validate: bool = True) -> Iterator[Record] | Iterator[RawMessage]:
+    """Stream the records of a trace file in one pass, raising a `TraceError` at the first damage.
+
+    Every record before the damage is yielded first. `TraceTruncatedError`: the file ends early
+    or lacks the `TraceEnd`; `SchemaVersionError`: the header's major version is not
+    `SCHEMA_MAJOR`; `TraceError` otherwise. With `validate=False`, yields `RawMessage`s (topic,
+    MCAP sequence, JSON object) and checks only the container, truncation and that each message
+    is a JSON object: no topics, order, version, `TraceEnd` or model checks.
+    """
+    name = os.fspath(path)
+    return _iter_records(name) if validate else _iter_raw(name)
+
+
+def read_trace(path: StrPath) -> TraceContents:
+    """The whole trace in memory (for small files), with the errors of `iter_trace`."""
+    header: RunHeader | None = None
+    end: TraceEnd | None = None
+    routes: list[Route] = []
+    steps: list[Step] = []
+    episodes: list[Episode] = []
+    for record in iter_trace(path):
+        if isinstance(record, RunHeader):
+            header = record
+        elif isinstance(record, Route):
+            routes.append(record)
+        elif isinstance(record, Step):
+            steps.append(record)
+        elif isinstance(record, Episode):
+            episodes.append(record)
+        else:
+            end = record
+    # iter_trace raises unless the header came first and the end last.
+    assert header is not None and end is not None
+    return TraceContents(header, tuple(routes), tuple(steps), tuple(episodes), end)
