@@ -19,7 +19,8 @@ from town_core.libero import capsule_matches_goal
 from town_core.routing import route_all
 
 # (method, profile) pairs of the main job.
-DEMO_RUNS = (("town", "strict"), ("town", "paper"), ("raw_append", "strict"), ("base", "strict"))
+# The comparison methods ignore the profile (they have no checker), so they run once each.
+DEMO_RUNS = (("town", "strict"), ("town", "paper"), ("raw_append", "paper"), ("base", "paper"))
 
 
 @dataclass(frozen=True)
@@ -49,16 +50,18 @@ def run_demo(out_dir: Path) -> list[Path]:
     for method, profile in DEMO_RUNS:
         interface = TownInterface(TownConfig(method=method, profile=profile), encoder=encoder)
         encoder = encoder or interface.encoder
-        out = out_dir / f"libero_{method}_{profile}.mcap"
+        out = out_dir / (f"libero_{method}_{profile}.mcap" if method == "town" else f"libero_{method}.mcap")
         out.unlink(missing_ok=True)
         counts = route_all(interface, inputs, out, source="<builtin>/libero_tasks.jsonl")
         matched = _goal_matches(out, goals)
         share = f"{matched}/{counts['authorized']}" if method != "raw_append" else "n/a"
+        shown = profile if method == "town" else "-"
         print(
-            f"{method:<11} {profile:<7} {counts['bypass']:>6} {counts['rejected']:>8} {counts['authorized']:>10} "
+            f"{method:<11} {shown:<7} {counts['bypass']:>6} {counts['rejected']:>8} {counts['authorized']:>10} "
             f"{share:>10}  {out}"
         )
         written.append(out)
+    print("goal-match: authorized capsules that name the task's bddl goal object and target")
     return written
 
 

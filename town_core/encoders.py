@@ -124,6 +124,10 @@ def _set_offline() -> None:
     # Weights are local files; make sure no library reaches for the Hugging Face Hub.
     os.environ["HF_HUB_OFFLINE"] = "1"
     os.environ["TRANSFORMERS_OFFLINE"] = "1"
+    # The weight-loading progress bar would interleave with the CLI's own progress and output.
+    os.environ.setdefault("HF_HUB_DISABLE_PROGRESS_BARS", "1")
+    os.environ.setdefault("TRANSFORMERS_VERBOSITY", "error")
+    os.environ.setdefault("TRANSFORMERS_NO_ADVISORY_WARNINGS", "1")
 
 
 def _to_unit_float32(features: torch.Tensor) -> Vectors:
