@@ -110,9 +110,9 @@ class TownInterface:
             software_version=version("town"),
             run_id=self.run_id,
             created_unix_ns=time.time_ns(),
-            method=self.config.method,  # type: ignore[arg-type]
-            profile=self.config.profile,  # type: ignore[arg-type]
-            renderer=self.config.renderer,  # type: ignore[arg-type]
+            method=self.config.method,
+            profile=self.config.profile,
+            renderer=self.config.renderer,
             top_k=self.config.top_k,
             max_checks=self.config.max_checks,
             coefficients=self.config.coefficients,
@@ -178,7 +178,7 @@ class TownInterface:
             instruction=instruction,
             base_prompt=base_prompt,
             base_prompt_sha256=sha256_text(base_prompt),
-            method=self.config.method,  # type: ignore[arg-type]
+            method=self.config.method,
             admitted=admitted,
             task=task,
             task_signature=task_sig,
@@ -246,8 +246,8 @@ class TownInterface:
             m_obj=c.m_obj,
             m_tgt=c.m_tgt,
             m_ctx=c.m_ctx,
-            r_obj=c.r_obj,  # type: ignore[arg-type]
-            r_tgt=c.r_tgt,  # type: ignore[arg-type]
+            r_obj=c.r_obj,
+            r_tgt=c.r_tgt,
             score=value,
         )
 

@@ -345,3 +345,24 @@ def test_build_encoder_unknown_name(spec: str) -> None:
 def test_build_encoder_typo_suggests_minilm() -> None:
     with pytest.raises(UnknownNameError, match="did you mean 'minilm'"):
         build_encoder("minlm")
+
+
+def test_open_clip_encoder_drives_a_route_and_is_named_in_the_run_header(
+    tiny_clip: tuple[Path, Any], tmp_path: Path
+) -> None:
+    from schema.io import read_trace
+    from town_core.cli import main
+
+    checkpoint, _ = tiny_clip
+    source = tmp_path / "in.txt"
+    source.write_text("Place the black bowl on the plate.\nopen the microwave\n", encoding="utf-8")
+    out = tmp_path / "clip.mcap"
+    code = main(["route", str(source), "--out", str(out), "--encoder", f"open_clip:{TINY_ARCH}",
+                 "--checkpoint", str(checkpoint), "--profile", "paper"])  # fmt: skip
+    assert code == 0
+    trace = read_trace(out)
+    assert trace.header.encoder == EncoderInfo(
+        encoder_id=f"open_clip:{TINY_ARCH}", weights_sha256=_file_sha256(checkpoint), dim=32
+    )
+    assert len(trace.routes) == 2
+    assert all(len(route.candidates) == 5 for route in trace.routes)
