@@ -264,16 +264,18 @@ class Budget(_Record):
 class Timings(_Record):
     """Wall-clock nanoseconds per stage; informative only, never part of a decision."""
 
+    parse_ns: int = 0
+    """Parsing the instruction (ParseTask) and admission."""
     encode_ns: int = 0
-    """Encoding the instruction."""
+    """Encoding the instruction (a cache hit when it was seen before)."""
     retrieve_ns: int = 0
     """Retrieving candidates from the memory."""
     score_ns: int = 0
     """Scoring and reranking candidates."""
     check_ns: int = 0
-    """Running the hard checker."""
+    """Running the hard checker (strict: including rendering the task's own capsule once)."""
     render_ns: int = 0
-    """Rendering the capsule and the prompt."""
+    """Rendering the Base and resolved prompts and hashing them."""
 
 
 class Route(_Record):

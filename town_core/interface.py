@@ -15,7 +15,7 @@ import uuid
 from dataclasses import dataclass
 from importlib.metadata import version
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Literal
 
 import numpy as np
 
@@ -40,7 +40,7 @@ from town_core.cascade import check_reasons, run_cascade
 from town_core.config import RERANKING_METHODS, TownConfig
 from town_core.encoders import CachedEncoder, TextEncoder, build_encoder
 from town_core.index import MemoryIndex
-from town_core.memory import Memory, MemoryEntry, load_memory
+from town_core.memory import Memory, load_memory
 from town_core.parser import parse_context, parse_task, signature, task_signature
 from town_core.render import prompt_renderer, render_capsule
 from town_core.score import Components, components, rerank, score
@@ -142,34 +142,37 @@ class TownInterface:
         task = parse_task(instruction)
         task_sig = task_signature(task)
         admitted = self.config.method != "base" and self.admission.admit(label)
-        laps: dict[str, int] = {}
+        laps = {"parse_ns": clock.lap()}
         candidates: tuple[Candidate, ...] = ()
         order: tuple[str, ...] = ()
         checks: tuple[Check, ...] = ()
         chosen: int | None = None
         capsule: Capsule | None = None
         appended: str | None = None
-        resolved = instruction
         if admitted:
-            candidates, order, laps = self._propose(instruction, task_sig, clock)
-            checks, chosen = self._decide(task, task_sig, candidates, order)
+            candidates, order = self._propose(instruction, task_sig, clock, laps)
+            # strict renders from the task's own parse: one capsule for every candidate, rendered
+            # (and parsed back for its signature) once, before anyone is inspected.
+            own = self._task_capsule(task_sig) if self._strict_town else None
+            checks, chosen = self._decide(task, task_sig, candidates, order, own.signature if own else None)
             laps["check_ns"] = clock.lap()
-        if chosen is not None:
-            entry = self.memory.by_id(order[chosen - 1])
-            if self.config.method == "raw_append":
-                appended = entry.raw_plan
-                resolved = f"{instruction} {appended}"
-            else:
-                capsule = self._capsule(task_sig, entry)
-                # Unrenderable context: u* = l (only comparison methods get here; town's checker
-                # rejects empty contexts first).
-                resolved = capsule.text if capsule else instruction
-        authorized = capsule is not None or appended is not None
-        state: RouteState = "authorized" if authorized else ("rejected" if admitted else "bypass")
-        chosen = chosen if authorized else None
-        prompt = self._render(resolved)
-        base_prompt = self._render(instruction)
-        resolved_sig = capsule.signature if capsule else (task_sig if resolved == instruction else signature(resolved))
+            if chosen is not None and self.config.method == "raw_append":
+                appended = self.memory.by_id(order[chosen - 1]).raw_plan
+            elif chosen is not None:
+                # None when the context is unrenderable: u* = l (only comparison methods get here;
+                # town's checker rejects empty contexts first).
+                capsule = own if self._strict_town else self._context_capsule(order[chosen - 1])
+        state: RouteState = "authorized" if capsule or appended else ("rejected" if admitted else "bypass")
+        chosen = chosen if state == "authorized" else None
+        if capsule is not None:
+            resolved, resolved_sig = capsule.text, capsule.signature
+        elif appended is not None:
+            resolved = f"{instruction} {appended}"
+            resolved_sig = signature(resolved)
+        else:
+            resolved, resolved_sig = instruction, task_sig
+        base_prompt, prompt = self._render(instruction), self._render(resolved)
+        hashes = sha256_text(base_prompt), sha256_text(resolved), sha256_text(prompt)
         laps["render_ns"] = clock.lap()
         route = Route(
             route_id=f"{self.run_id}-{self._routes:06d}",
@@ -177,7 +180,7 @@ class TownInterface:
             label=label,
             instruction=instruction,
             base_prompt=base_prompt,
-            base_prompt_sha256=sha256_text(base_prompt),
+            base_prompt_sha256=hashes[0],
             method=self.config.method,
             admitted=admitted,
             task=task,
@@ -191,9 +194,9 @@ class TownInterface:
             capsule=capsule,
             appended_text=appended,
             resolved_instruction=resolved,
-            resolved_instruction_sha256=sha256_text(resolved),
+            resolved_instruction_sha256=hashes[1],
             resolved_prompt=prompt,
-            resolved_prompt_sha256=sha256_text(prompt),
+            resolved_prompt_sha256=hashes[2],
             signature_preserved=resolved_sig == task_sig,
             resolved_signature=resolved_sig,
             budget=Budget(
@@ -209,12 +212,15 @@ class TownInterface:
             instruction=resolved, prompt=prompt, prompt_sha256=route.resolved_prompt_sha256, state=state, route=route
         )
 
+    @property
+    def _strict_town(self) -> bool:
+        return self.config.method == "town" and self.config.profile == "strict"
+
     def _propose(
-        self, instruction: str, task_sig: Signature, clock: _Stopwatch
-    ) -> tuple[tuple[Candidate, ...], tuple[str, ...], dict[str, int]]:
+        self, instruction: str, task_sig: Signature, clock: _Stopwatch, laps: dict[str, int]
+    ) -> tuple[tuple[Candidate, ...], tuple[str, ...]]:
         """One retrieval of K candidates, their score components, and the inspection order."""
         assert self.encoder is not None and self._index is not None
-        laps = {"encode_ns": 0, "retrieve_ns": 0, "score_ns": 0}
         query = self.encoder.encode([instruction])[0]
         laps["encode_ns"] = clock.lap()
         hits = self._index.search(query, self.config.top_k)
@@ -233,7 +239,7 @@ class TownInterface:
         else:
             order = tuple(c.entry_id for c in candidates)
         laps["score_ns"] = clock.lap()
-        return tuple(candidates), order, laps
+        return tuple(candidates), order
 
     def _candidate(self, entry_id: str, c: Components, context: Signature, value: float | None) -> Candidate:
         return Candidate(
@@ -252,7 +258,12 @@ class TownInterface:
         )
 
     def _decide(
-        self, task: TaskParse, task_sig: Signature, candidates: tuple[Candidate, ...], order: tuple[str, ...]
+        self,
+        task: TaskParse,
+        task_sig: Signature,
+        candidates: tuple[Candidate, ...],
+        order: tuple[str, ...],
+        capsule_sig: Signature | None,
     ) -> tuple[tuple[Check, ...], int | None]:
         """`town`: the Top-2 fail-closed cascade. Comparison methods take rank 1 unchecked."""
         if not order:
@@ -261,31 +272,32 @@ class TownInterface:
             return (), 1
         by_id = {c.entry_id: c for c in candidates}
 
-        strict = self.config.profile == "strict"
-        # strict renders from the task's own parse, so the capsule (and its signature) is the same
-        # for every candidate: render it once, as text analysis, before inspecting anyone.
-        own = render_capsule(task_sig.obj, task_sig.rel, task_sig.tgt) if strict else None
-        own_sig = signature(own) if own else None
-
         def reasons_of(entry_id: str) -> tuple[str, ...]:
             c = by_id[entry_id]
             comps = Components(c.similarity, c.m_obj, c.m_tgt, c.m_ctx, c.r_obj, c.r_tgt, c.clip_rank)
-            return check_reasons(task, task_sig, self._contexts[entry_id], comps, self.config.profile, own_sig)
+            return check_reasons(task, task_sig, self._contexts[entry_id], comps, self.config.profile, capsule_sig)
 
         return run_cascade(order, reasons_of, self.config.max_checks)
 
-    def _capsule(self, task_sig: Signature, entry: MemoryEntry) -> Capsule | None:
-        """RenderCapsule: fields from the accepted context (paper) or the task's own parse (strict)."""
-        from_task = self.config.method == "town" and self.config.profile == "strict"
-        fields = task_sig if from_task else self._contexts[entry.id]
-        text = render_capsule(fields.obj, fields.rel, fields.tgt)
-        if text is None:
-            return None
-        return Capsule(
-            object=fields.obj,
-            relation=fields.rel,
-            target=fields.tgt,
-            text=text,
-            fields_from="task" if from_task else "context",
-            signature=signature(text),
-        )
+    def _task_capsule(self, task_sig: Signature) -> Capsule | None:
+        """strict: the capsule rendered from the task's own parse (None if it has no full parse)."""
+        return _capsule(task_sig, "task")
+
+    def _context_capsule(self, entry_id: str) -> Capsule | None:
+        """paper and the comparison methods: the capsule rendered from a retrieved context."""
+        return _capsule(self._contexts[entry_id], "context")
+
+
+def _capsule(fields: Signature, fields_from: Literal["task", "context"]) -> Capsule | None:
+    """RenderCapsule(fields), with the signature its text parses back to."""
+    text = render_capsule(fields.obj, fields.rel, fields.tgt)
+    if text is None:
+        return None
+    return Capsule(
+        object=fields.obj,
+        relation=fields.rel,
+        target=fields.tgt,
+        text=text,
+        fields_from=fields_from,
+        signature=signature(text),
+    )
