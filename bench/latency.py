@@ -41,15 +41,15 @@ from town_core.interface import TownInterface
 from town_core.render import prompt_renderer
 
 # The stages `Route.timings` records, in pipeline order.
-STAGES = ("encode", "retrieve", "score", "check", "render")
+STAGES = ("parse", "encode", "retrieve", "score", "check", "render")
 # Rows reported per decision: the stages, the unattributed rest of resolve, the trace write, totals.
 ROWS = (*STAGES, "other", "trace_write", "resolve", "resolve+write")
 # Flush interval of the comparison rewrite (the writer's default is 1: crash-safe per route).
 COMPARISON_FLUSH_EVERY = 100
 NOTES = (
-    "Stages come from Route.timings. The stopwatch starts before parse_task, so encode (town) and render"
-    " (base) include parsing the instruction; 'other' is resolve minus the stages: building the Route"
-    " record, including its four SHA-256 hashes, which no stage covers.",
+    "Stages come from Route.timings: parse (ParseTask and admission), encode, retrieve, score (and rerank),"
+    " check (strict: including its one render of the task's own capsule), render (the capsule, both prompts and"
+    " their SHA-256 hashes); 'other' is resolve minus the stages: building the Route record.",
     "resolve is perf_counter_ns around TownInterface.resolve; trace_write around TraceWriter.write(route).",
     "The cached and uncached variants share one MiniLM model; uncached passes it bare (no memo).",
 )
@@ -111,7 +111,10 @@ def run_decisions(
             writer.write(route)
             written = time.perf_counter_ns()
             timings = route.timings
-            stages = (timings.encode_ns, timings.retrieve_ns, timings.score_ns, timings.check_ns, timings.render_ns)
+            stages = (
+                timings.parse_ns, timings.encode_ns, timings.retrieve_ns, timings.score_ns, timings.check_ns,
+                timings.render_ns,
+            )  # fmt: skip
             for name, value in zip(STAGES, stages, strict=True):
                 samples[name].append(value)
             samples["other"].append(resolved - start - sum(stages))
@@ -270,7 +273,7 @@ def print_table(report: dict[str, Any]) -> None:
         for row, stats in entry["rows"].items():
             cells = [stats_[q] for stats_ in [*stats["rounds"], stats["pooled"]] for q in ("p50_ns", "p99_ns")]
             print(f"  {row:<14}" + "".join(f"{_us(c):>10}" for c in cells))
-    print("\n(encode and base's render include parse_task; other: building the Route record and its hashes)")
+    print("\n(parse: ParseTask and admission; render: both prompts and their hashes; other: building the Route record)")
     direct_rounds, direct_pooled = report["baseline_render_hash"]["rounds"], report["baseline_render_hash"]["pooled"]
     cells = [s[q] for s in [*direct_rounds, direct_pooled] for q in ("p50_ns", "p99_ns")]
     print("\nrender Base prompt + sha256 only (no Route record)")
