@@ -418,7 +418,7 @@ class TraceEnd(_Record):
 AnyRecord = Annotated[RunHeader | Route | Step | Episode | TraceEnd, Field(discriminator="kind")]
 ANY_RECORD: TypeAdapter[RunHeader | Route | Step | Episode | TraceEnd] = TypeAdapter(AnyRecord)
 
-MODEL_BY_KIND: dict[str, type[_Record]] = {
+MODEL_BY_KIND: dict[str, type[RunHeader | Route | Step | Episode | TraceEnd]] = {
     KIND_RUN: RunHeader,
     KIND_ROUTE: Route,
     KIND_STEP: Step,

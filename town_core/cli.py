@@ -52,6 +52,11 @@ def build_parser() -> argparse.ArgumentParser:
     route.add_argument("--force", action="store_true", help="overwrite --out if it exists")
     _interface_options(route)
 
+    verify = sub.add_parser("verify", help="check every property on traces (also installed as town-verify)")
+    from verifier.cli import add_arguments
+
+    add_arguments(verify)
+
     demo = sub.add_parser("demo", help="the main job: route the embedded LIBERO tasks with each method into traces/")
     demo.add_argument("--out-dir", default="traces", help="folder for the traces (default: traces/)")
     return parser
@@ -99,7 +104,15 @@ def cmd_demo(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
-COMMANDS = {"route": cmd_route, "demo": cmd_demo}
+def cmd_verify(args: argparse.Namespace) -> int:
+    # The verifier imports `schema` only (and `town_core` for --recompute); dispatching to it from
+    # here keeps one `town` entry point without making it depend on the interface.
+    from verifier.cli import run
+
+    return run(args)
+
+
+COMMANDS = {"route": cmd_route, "verify": cmd_verify, "demo": cmd_demo}
 
 
 def main(argv: Sequence[str] | None = None) -> int:

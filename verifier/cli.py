@@ -1,0 +1,125 @@
+"""`town verify PATH...` (also installed as `town-verify`): check every property on every trace.
+
+Exit codes: 0 every property holds (warnings allowed), 1 a property is violated, 2 a trace is
+unreadable or malformed (what was read before the damage is still checked and reported),
+3 bad usage. The table goes to stdout; `--json FILE` and `--junit FILE` write reports.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+from collections.abc import Callable, Iterator, Sequence
+from multiprocessing import get_context
+from pathlib import Path
+from typing import NoReturn
+
+from schema.constants import TRACE_GLOB
+from schema.errors import DataError, UsageError
+from verifier.report import FileReport, overall_exit, render_table, write_json, write_junit
+from verifier.scan import check_file
+
+EXIT_USAGE = 3
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str) -> NoReturn:
+        self.print_usage(sys.stderr)
+        self.exit(EXIT_USAGE, f"{self.prog}: error: {message}\n")
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    """The options of `town verify` (shared with `town-verify`)."""
+    p.add_argument("paths", nargs="+", help="trace files, or folders searched recursively for *.mcap")
+    p.add_argument("--json", metavar="FILE", help="write a machine-readable report ('-' for stdout)")
+    p.add_argument("--junit", metavar="FILE", help="write JUnit XML for CI systems")
+    p.add_argument("--jobs", type=int, default=1, help="check files in N parallel processes (default 1)")
+    p.add_argument("--recompute", action="store_true", help="R1: rebuild the interface and re-run every route")
+    p.add_argument("--memory", help="with --recompute: the memory file the trace was made with")
+    p.add_argument("--checkpoint", help="with --recompute: the open_clip checkpoint the trace was made with")
+    p.add_argument("--manifest", help="with --recompute: the task_prior manifest file the trace was made with")
+
+
+def trace_files(paths: Sequence[str]) -> list[Path]:
+    """Every trace named: files as given, folders searched recursively, in sorted order."""
+    found: list[Path] = []
+    for raw in paths:
+        path = Path(raw)
+        if path.is_dir():
+            found += sorted(p for p in path.rglob(TRACE_GLOB) if p.is_file())
+        elif path.is_file():
+            found.append(path)
+        else:
+            raise UsageError(f"{raw}: no such file or folder")
+    if not found:
+        raise UsageError(f"no {TRACE_GLOB} files under {', '.join(paths)}")
+    return found
+
+
+def _check_one(args: tuple[str, bool, str | None, str | None, str | None]) -> FileReport:
+    path, recompute, memory, checkpoint, manifest = args
+    if not recompute:
+        return check_file(path)
+    from verifier.recompute import RecomputeInputs, Recomputer
+
+    return check_file(path, Recomputer(RecomputeInputs(memory, checkpoint, manifest)))
+
+
+def check_paths(files: Sequence[Path], jobs: int, *, recompute: bool = False, memory: str | None = None,
+                checkpoint: str | None = None, manifest: str | None = None) -> Iterator[FileReport]:  # fmt: skip
+    """Reports in file order; with jobs > 1, files are checked in parallel worker processes."""
+    work = [(str(f), recompute, memory, checkpoint, manifest) for f in files]
+    if jobs <= 1 or len(work) == 1:
+        yield from map(_check_one, work)
+        return
+    with get_context("spawn").Pool(min(jobs, len(work))) as pool:
+        yield from pool.imap(_check_one, work)
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run a parsed `verify` command; returns the exit code."""
+    if args.jobs < 1:
+        raise UsageError(f"--jobs must be at least 1, got {args.jobs}")
+    if not args.recompute and (args.memory or args.checkpoint or args.manifest):
+        raise UsageError("--memory, --checkpoint and --manifest only apply with --recompute")
+    files = trace_files(args.paths)
+    reports = list(check_paths(files, args.jobs, recompute=args.recompute, memory=args.memory,
+                               checkpoint=args.checkpoint, manifest=args.manifest))  # fmt: skip
+    print(render_table(reports))
+    if args.json == "-":
+        import json
+
+        from verifier.report import to_json
+
+        print(json.dumps(to_json(reports), indent=1))
+    elif args.json:
+        write_json(reports, args.json)
+    if args.junit:
+        write_junit(reports, args.junit)
+    return overall_exit(reports)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of `town-verify`."""
+    parser = _Parser(prog="town-verify", description=__doc__.splitlines()[0])
+    add_arguments(parser)
+    args = parser.parse_args(argv)
+    return guarded(run, args, "town-verify")
+
+
+def guarded(command: Callable[[argparse.Namespace], int], args: argparse.Namespace, prog: str) -> int:
+    """Run a command, mapping the project's errors to one stderr line and an exit code."""
+    os.environ.setdefault("HF_HUB_OFFLINE", "1")
+    try:
+        return command(args)
+    except DataError as err:
+        print(f"{prog}: error: {err}", file=sys.stderr)
+        return 2
+    except UsageError as err:
+        print(f"{prog}: usage error: {err}", file=sys.stderr)
+        return EXIT_USAGE
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

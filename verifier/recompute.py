@@ -1,0 +1,125 @@
+"""R1: rebuild the interface a trace names and re-run every route (`town verify --recompute`).
+
+This is the one part of the verifier that imports `town_core`. It refuses, with a usage error,
+when the memory, encoder weights or manifest at hand do not hash to what the run header records:
+a recomputation against other inputs would prove nothing. Decisions (order, checks, state,
+capsule, prompts, hashes) must match exactly; similarities and scores within `FLOAT_TOLERANCE`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+from schema.errors import UsageError
+from schema.hashing import sha256_json
+from schema.records import Route, RunHeader
+
+# float32 embeddings recomputed on another machine may differ in the last bits.
+FLOAT_TOLERANCE = 1e-5
+_FLOAT_FIELDS = frozenset({"similarity", "score"})
+_IGNORED = {"seq", "route_id", "timings"}
+
+
+class RecomputeError(UsageError):
+    """The inputs at hand are not the ones the trace was produced with."""
+
+
+@dataclass(frozen=True)
+class RecomputeInputs:
+    """What the verifier is given to rebuild the interface."""
+
+    # Memory file; None means the embedded default memory.
+    memory: str | None = None
+    # Local checkpoint for an open_clip encoder.
+    checkpoint: str | None = None
+    # task_prior manifest file, when the trace names a manifest that is not built in.
+    manifest: str | None = None
+
+
+class Recomputer:
+    """Re-runs routes with an interface rebuilt from each run header (one interface per header)."""
+
+    def __init__(self, inputs: RecomputeInputs) -> None:
+        self.inputs = inputs
+        self._interfaces: dict[str, Any] = {}
+
+    def __call__(self, route: Route, header: RunHeader) -> list[str]:
+        """Reasons `route` is not what the rebuilt interface produces for its inputs."""
+        interface = self._interface(header)
+        again = interface.resolve(route.instruction, label=route.label, input_id=route.input_id).route
+        return diff_routes(route.model_dump(mode="json"), again.model_dump(mode="json"))
+
+    def _interface(self, header: RunHeader) -> Any:
+        key = sha256_json(header.model_dump(mode="json", exclude={"run_id", "created_unix_ns", "shard"}))
+        if key not in self._interfaces:
+            self._interfaces[key] = build_interface(header, self.inputs)
+        return self._interfaces[key]
+
+
+def build_interface(header: RunHeader, inputs: RecomputeInputs) -> Any:
+    """A TownInterface configured as `header` says, after checking every hash it records."""
+    from town_core.admission import load_manifest
+    from town_core.config import TownConfig
+    from town_core.encoders import CachedEncoder, build_encoder
+    from town_core.interface import TownInterface
+    from town_core.memory import load_memory
+
+    memory = load_memory(inputs.memory)
+    if header.memory is not None and memory.sha256 != header.memory.sha256:
+        raise RecomputeError(
+            f"memory {memory.source} hashes to {memory.sha256[:12]}..., the trace was made with "
+            f"{header.memory.sha256[:12]}... ({header.memory.source}); pass --memory with that file"
+        )
+    manifest = None
+    if header.admission.gate == "task_prior":
+        manifest = inputs.manifest or header.admission.manifest_name
+        found = load_manifest(manifest or "five-suite")
+        if sha256_json(found.model_dump(mode="json")) != header.admission.manifest_sha256:
+            raise RecomputeError(f"manifest {manifest} does not hash to the trace's manifest_sha256")
+    encoder = None
+    if header.encoder is not None:
+        spec = "minilm" if header.encoder.encoder_id.startswith("minilm") else header.encoder.encoder_id
+        encoder = CachedEncoder(build_encoder(spec, inputs.checkpoint))
+        if encoder.info.weights_sha256 != header.encoder.weights_sha256:
+            raise RecomputeError(
+                f"encoder {header.encoder.encoder_id} weights at hand hash to {encoder.info.weights_sha256[:12]}..., "
+                f"the trace's to {header.encoder.weights_sha256[:12]}..."
+            )
+    config = TownConfig(
+        method=header.method,
+        profile=header.profile,
+        renderer=header.renderer,
+        admission=header.admission.gate,
+        manifest=manifest if header.admission.gate == "task_prior" else None,
+        memory=inputs.memory,
+        top_k=header.top_k,
+        max_checks=header.max_checks,
+        coefficients=header.coefficients,
+    )
+    return TownInterface(config, memory=memory, encoder=encoder, run_id=header.run_id)
+
+
+def diff_routes(logged: Any, again: Any, path: str = "") -> list[str]:
+    """Where two dumped routes differ: floats of `_FLOAT_FIELDS` within tolerance, the rest exactly."""
+    if isinstance(logged, dict) and isinstance(again, dict):
+        reasons: list[str] = []
+        for key in sorted(set(logged) | set(again)):
+            if not path and key in _IGNORED:
+                continue
+            reasons += diff_routes(logged.get(key), again.get(key), f"{path}.{key}" if path else key)
+        return reasons
+    if isinstance(logged, list) and isinstance(again, list):
+        if len(logged) != len(again):
+            return [f"{path}: {len(logged)} logged, {len(again)} recomputed"]
+        return [r for i, (a, b) in enumerate(zip(logged, again, strict=True)) for r in diff_routes(a, b, f"{path}.{i}")]
+    if path.rsplit(".", 1)[-1] in _FLOAT_FIELDS and isinstance(logged, float) and isinstance(again, float):
+        return [] if abs(logged - again) <= FLOAT_TOLERANCE else [f"{path}: logged {logged!r}, recomputed {again!r}"]
+    if logged != again:
+        return [f"{path}: logged {_short(logged)}, recomputed {_short(again)}"]
+    return []
+
+
+def _short(value: Any) -> str:
+    text = repr(value)
+    return text if len(text) <= 80 else text[:77] + "..."

@@ -1,0 +1,225 @@
+"""Checking one trace file in one streaming pass.
+
+The scanner reads raw messages (`schema.io.iter_trace(validate=False)`), validates each against
+its record model itself (so that one bad message is an S1 finding, not the end of the file),
+tracks `seq` to notice removed, duplicated and reordered records, runs the route properties of
+`verifier.properties`, and follows episodes for I2. Its memory is flat in the number of routes:
+the only per-route state, the prompt hash each step must match, is kept only for files whose
+MCAP summary says they hold steps or episodes (or that have no summary to ask).
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+from mcap.exceptions import McapError
+from mcap.reader import make_reader
+from pydantic import ValidationError
+
+from schema.constants import KIND_BY_TOPIC, SCHEMA_MAJOR, TOPIC_EPISODE, TOPIC_STEP
+from schema.errors import TraceError
+from schema.io import iter_trace
+from schema.records import MODEL_BY_KIND, Episode, Route, RunHeader, Step, TraceEnd
+from verifier.properties import CATALOGUE, w1_is_violation, w1_reasons
+from verifier.report import FileReport
+
+# A route-level recomputation (R1): reasons a route does not reproduce.
+Recompute = Callable[[Route, RunHeader], list[str]]
+
+
+@dataclass
+class _Episode:
+    route_id: str
+    steps: int = 0
+
+
+@dataclass
+class _State:
+    report: FileReport
+    keep_routes: bool
+    header: RunHeader | None = None
+    expected_seq: int = 0
+    ended: bool = False
+    routes: int = 0
+    steps: int = 0
+    episodes: int = 0
+    route_prompts: dict[str, str] = field(default_factory=dict)
+    open_episodes: dict[str, _Episode] = field(default_factory=dict)
+    closed_episodes: set[str] = field(default_factory=set)
+    routes_in_episodes: set[str] = field(default_factory=set)
+    last_route_id: str | None = None
+
+    def s1(self, record_id: str | None, reason: str, malformed: bool = False) -> None:
+        self.report.add("S1", record_id, reason, malformed=malformed)
+
+
+def _has_episode_records(path: str) -> bool:
+    """Whether the file may hold steps or episodes (True when its summary cannot tell)."""
+    try:
+        with open(path, "rb") as handle:
+            summary = make_reader(handle).get_summary()
+    except (McapError, OSError, ValueError, KeyError, EOFError):
+        return True
+    if summary is None or summary.statistics is None:
+        return True
+    topics = {c.id: c.topic for c in summary.channels.values()}
+    counts = summary.statistics.channel_message_counts
+    return any(counts.get(cid, 0) for cid, topic in topics.items() if topic in (TOPIC_STEP, TOPIC_EPISODE))
+
+
+def check_file(path: str | os.PathLike[str], recompute: Recompute | None = None) -> FileReport:
+    """Check every property on one trace file; never raises for bad data (it is in the report)."""
+    name = os.fspath(path)
+    report = FileReport(path=name)
+    state = _State(report=report, keep_routes=_has_episode_records(name))
+    try:
+        for position, raw in enumerate(iter_trace(name, validate=False)):
+            _message(state, position, raw.topic, raw.seq, raw.data, recompute)
+    except TraceError as err:
+        report.fail(str(err))
+        report.add("S1", state.last_route_id, f"trace unreadable after {state.routes} routes: {err.problem}",
+                   malformed=True)  # fmt: skip
+    else:
+        if not state.ended:
+            state.s1(None, "no trace_end record: the file was truncated or its writer never closed it", True)
+    for episode_id, episode in state.open_episodes.items():
+        report.add("I2", episode.route_id, f"episode {episode_id} has {episode.steps} steps but no episode record")
+    report.routes, report.steps, report.episodes = state.routes, state.steps, state.episodes
+    return report
+
+
+def _message(state: _State, position: int, topic: str, seq: int, data: dict[str, object],
+             recompute: Recompute | None) -> None:  # fmt: skip
+    kind = KIND_BY_TOPIC.get(topic)
+    raw_id = data.get("route_id")
+    record_id = raw_id if isinstance(raw_id, str) else None
+    if kind is None:
+        state.s1(record_id, f"record {position}: unknown topic {topic!r}", malformed=True)
+        return
+    try:
+        record = MODEL_BY_KIND[kind].model_validate(data)
+    except ValidationError as err:
+        first = err.errors()[0]
+        where = ".".join(str(p) for p in first["loc"]) or "<record>"
+        state.s1(record_id, f"record {position} ({topic}): field '{where}': {first['msg']}", malformed=True)
+        state.expected_seq = seq + 1
+        return
+    _sequence(state, position, record.seq, seq, record_id)
+    if state.ended:
+        state.s1(record_id, f"record {position} comes after the trace_end record")
+    if isinstance(record, RunHeader):
+        _header(state, position, record)
+    elif state.header is None:
+        state.s1(record_id, f"record {position}: no run header before the first {kind} record", malformed=True)
+    elif isinstance(record, Route):
+        _route(state, record, recompute)
+    elif isinstance(record, Step):
+        _step(state, record)
+    elif isinstance(record, Episode):
+        _episode(state, record)
+    elif isinstance(record, TraceEnd):
+        _end(state, record)
+
+
+def _sequence(state: _State, position: int, seq: int, mcap_seq: int, record_id: str | None) -> None:
+    if seq != mcap_seq:
+        state.s1(record_id, f"record {position}: seq {seq} differs from its MCAP message sequence {mcap_seq}")
+    if seq > state.expected_seq:
+        missing = seq - state.expected_seq
+        state.s1(record_id, f"seq jumps from {state.expected_seq - 1} to {seq}: {missing} record(s) removed before it")
+    elif seq < state.expected_seq:
+        state.s1(record_id, f"seq {seq} repeats or goes back (expected {state.expected_seq}): duplicated or moved")
+    state.expected_seq = max(state.expected_seq, seq + 1)
+
+
+def _header(state: _State, position: int, header: RunHeader) -> None:
+    if state.header is not None or position != 0:
+        state.s1(None, f"record {position}: a second run header (a trace has exactly one, first)", malformed=True)
+        return
+    major = header.schema_version.split(".")[0]
+    if major != str(SCHEMA_MAJOR):
+        state.s1(None, f"schema_version {header.schema_version} is not readable (major {SCHEMA_MAJOR})", True)
+        return
+    state.header = header
+    state.report.profile, state.report.method = header.profile, header.method
+
+
+def _route(state: _State, route: Route, recompute: Recompute | None) -> None:
+    assert state.header is not None
+    header, report = state.header, state.report
+    state.routes += 1
+    state.last_route_id = route.route_id
+    for prop in CATALOGUE:
+        if prop.check is None:
+            continue
+        report.checked(prop.id)
+        if prop.id == "W1":
+            for reason in w1_reasons(route, header):
+                report.add("W1", route.route_id, reason, warning=not w1_is_violation(header))
+            continue
+        for reason in prop.check(route, header):
+            report.add(prop.id, route.route_id, reason)
+    if recompute is not None:
+        report.checked("R1")
+        for reason in recompute(route, header):
+            report.add("R1", route.route_id, reason)
+    if state.keep_routes:
+        if route.route_id in state.route_prompts:
+            state.s1(route.route_id, "route_id logged twice")
+        state.route_prompts[route.route_id] = route.resolved_prompt_sha256
+
+
+def _step(state: _State, step: Step) -> None:
+    assert state.header is not None
+    state.steps += 1
+    add = state.report.add
+    if step.episode_id in state.closed_episodes:
+        add("I2", step.route_id, f"episode {step.episode_id}: step t={step.t} after its episode record")
+        return
+    episode = state.open_episodes.setdefault(step.episode_id, _Episode(step.route_id))
+    prompt = state.route_prompts.get(step.route_id)
+    if prompt is None:
+        add("I2", step.route_id, f"episode {step.episode_id}: step t={step.t} before its route was logged")
+    elif step.prompt_sha256 != prompt:
+        add("I2", step.route_id, f"episode {step.episode_id}: step t={step.t} prompt hash differs from the route's p*")
+    if step.route_id != episode.route_id:
+        add("I2", step.route_id, f"episode {step.episode_id}: steps name two routes "
+            f"({episode.route_id}, {step.route_id})")  # fmt: skip
+    if step.t != episode.steps:
+        add("I2", step.route_id, f"episode {step.episode_id}: step t={step.t}, expected t={episode.steps}")
+    policy = state.header.policy
+    if policy is None:
+        add("I2", step.route_id, f"episode {step.episode_id}: steps recorded but the run header names no policy")
+    elif (step.generator, step.generator_sha256) != (policy.policy_id, policy.parameter_sha256):
+        add("I2", step.route_id, f"episode {step.episode_id}: step t={step.t} generated by {step.generator}, "
+            f"not the frozen policy {policy.policy_id}")  # fmt: skip
+    episode.steps += 1
+
+
+def _episode(state: _State, episode: Episode) -> None:
+    state.episodes += 1
+    state.report.checked("I2")
+    add = state.report.add
+    seen = state.open_episodes.pop(episode.episode_id, _Episode(episode.route_id))
+    if episode.episode_id in state.closed_episodes:
+        add("I2", episode.route_id, f"episode {episode.episode_id} recorded twice")
+    state.closed_episodes.add(episode.episode_id)
+    if episode.route_id not in state.route_prompts:
+        add("I2", episode.route_id, f"episode {episode.episode_id}: its route was not logged before it")
+    if episode.route_id in state.routes_in_episodes:
+        add("I2", episode.route_id, f"episode {episode.episode_id}: route already used by another episode")
+    state.routes_in_episodes.add(episode.route_id)
+    if seen.route_id != episode.route_id:
+        add("I2", episode.route_id, f"episode {episode.episode_id}: its steps ran under route {seen.route_id}")
+    if seen.steps != episode.steps:
+        add("I2", episode.route_id, f"episode {episode.episode_id}: says {episode.steps} steps, {seen.steps} logged")
+
+
+def _end(state: _State, end: TraceEnd) -> None:
+    state.ended = True
+    for kind, logged, counted in (("routes", end.routes, state.routes), ("steps", end.steps, state.steps),
+                                  ("episodes", end.episodes, state.episodes)):  # fmt: skip
+        if logged != counted:
+            state.s1(state.last_route_id, f"trace_end counts {logged} {kind}, the file holds {counted}")
