@@ -57,7 +57,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     add_arguments(verify)
 
-    demo = sub.add_parser("demo", help="the main job: route the embedded LIBERO tasks with each method into traces/")
+    demo = sub.add_parser(
+        "demo", help="the main job: route the embedded LIBERO tasks with each method into traces/, then verify"
+    )
     demo.add_argument("--out-dir", default="traces", help="folder for the traces (default: traces/)")
     return parser
 
@@ -98,10 +100,9 @@ def _print_counts(title: str, counts: Counter[str]) -> None:
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
-    from town_core.demo import run_demo
+    from town_core.demo import run_demo, verify_demo
 
-    run_demo(Path(args.out_dir))
-    return EXIT_OK
+    return verify_demo(run_demo(Path(args.out_dir)))
 
 
 def cmd_verify(args: argparse.Namespace) -> int:

@@ -1,7 +1,8 @@
 """The main job on the embedded defaults: route every original LIBERO task with each method.
 
-Writes one trace per (method, profile) under the output folder and prints, per trace, the routes
-per state and how many authorized capsules name the task's bddl goal object and target.
+Writes one trace per (method, profile) under the output folder, prints, per trace, the routes
+per state and how many authorized capsules name the task's bddl goal object and target, then
+verifies the traces as `town verify` would.
 """
 
 from __future__ import annotations
@@ -61,8 +62,18 @@ def run_demo(out_dir: Path) -> list[Path]:
             f"{share:>10}  {out}"
         )
         written.append(out)
-    print("goal-match: authorized capsules that name the task's bddl goal object and target")
+    print("goal-match: authorized capsules that name the task's bddl goal object and target\n")
     return written
+
+
+def verify_demo(traces: list[Path]) -> int:
+    """`town verify` over the demo's traces; prints the table, returns the verifier's exit code."""
+    from verifier.cli import check_paths
+    from verifier.report import overall_exit, render_table
+
+    reports = list(check_paths(traces, jobs=1))
+    print(render_table(reports))
+    return overall_exit(reports)
 
 
 def _goal_matches(trace: Path, goals: dict[str, list[list[str]]]) -> int:
