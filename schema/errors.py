@@ -26,7 +26,8 @@ class InputRecordError(DataError):
 
     def __init__(self, path: str, line: int, field: str, problem: str) -> None:
         self.path, self.line, self.field, self.problem = path, line, field, problem
-        super().__init__(f"{path}:{line}: field '{field}': {problem}")
+        where = f"{path}:{line}" if line > 0 else path  # line 0: the file as a whole
+        super().__init__(f"{where}: field '{field}': {problem}")
 
 
 class FileFieldError(DataError):

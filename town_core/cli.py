@@ -8,24 +8,13 @@ from __future__ import annotations
 
 import argparse
 import os
-import sys
 from collections import Counter
 from collections.abc import Sequence
 from pathlib import Path
-from typing import NoReturn
 
-from schema.errors import DataError, TownError, UsageError
+from schema.cli_support import EXIT_OK, Parser, run_guarded
+from schema.errors import UsageError
 from town_core.config import TownConfig
-
-EXIT_OK, EXIT_DATA, EXIT_USAGE = 0, 2, 3
-
-
-class _Parser(argparse.ArgumentParser):
-    """argparse, but usage errors exit with the project's usage code 3."""
-
-    def error(self, message: str) -> NoReturn:
-        self.print_usage(sys.stderr)
-        self.exit(EXIT_USAGE, f"{self.prog}: error: {message}\n")
 
 
 def _interface_options(p: argparse.ArgumentParser) -> None:
@@ -43,8 +32,8 @@ def _interface_options(p: argparse.ArgumentParser) -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = _Parser(prog="town", description="Auditable prompt authority for frozen VLA policies (TOWN-VLA).")
-    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
+    parser = Parser(prog="town", description="Auditable prompt authority for frozen VLA policies (TOWN-VLA).")
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=Parser)
 
     route = sub.add_parser("route", help="route instructions into an MCAP trace")
     route.add_argument("input", help="JSONL (instruction, optional id and label) or text, one instruction a line")
@@ -121,17 +110,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
     os.environ.setdefault("TRANSFORMERS_OFFLINE", "1")
     args = build_parser().parse_args(argv)
-    try:
-        return COMMANDS[args.command](args)
-    except DataError as err:
-        print(f"town {args.command}: error: {err}", file=sys.stderr)
-        return EXIT_DATA
-    except UsageError as err:
-        print(f"town {args.command}: usage error: {err}", file=sys.stderr)
-        return EXIT_USAGE
-    except TownError as err:  # a TownError outside both branches is a bug in the error tree
-        print(f"town {args.command}: error: {err}", file=sys.stderr)
-        return EXIT_DATA
+    return run_guarded(COMMANDS[args.command], args, f"town {args.command}")
 
 
 if __name__ == "__main__":

@@ -9,24 +9,15 @@ from __future__ import annotations
 
 import argparse
 import os
-import sys
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Iterator, Sequence
 from multiprocessing import get_context
 from pathlib import Path
-from typing import NoReturn
 
+from schema.cli_support import Parser, run_guarded
 from schema.constants import TRACE_GLOB
-from schema.errors import DataError, UsageError
+from schema.errors import UsageError
 from verifier.report import FileReport, overall_exit, render_table, write_json, write_junit
 from verifier.scan import check_file
-
-EXIT_USAGE = 3
-
-
-class _Parser(argparse.ArgumentParser):
-    def error(self, message: str) -> NoReturn:
-        self.print_usage(sys.stderr)
-        self.exit(EXIT_USAGE, f"{self.prog}: error: {message}\n")
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -102,23 +93,10 @@ def run(args: argparse.Namespace) -> int:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of `town-verify`."""
-    parser = _Parser(prog="town-verify", description=__doc__.splitlines()[0])
-    add_arguments(parser)
-    args = parser.parse_args(argv)
-    return guarded(run, args, "town-verify")
-
-
-def guarded(command: Callable[[argparse.Namespace], int], args: argparse.Namespace, prog: str) -> int:
-    """Run a command, mapping the project's errors to one stderr line and an exit code."""
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
-    try:
-        return command(args)
-    except DataError as err:
-        print(f"{prog}: error: {err}", file=sys.stderr)
-        return 2
-    except UsageError as err:
-        print(f"{prog}: usage error: {err}", file=sys.stderr)
-        return EXIT_USAGE
+    parser = Parser(prog="town-verify", description=__doc__.splitlines()[0])
+    add_arguments(parser)
+    return run_guarded(run, parser.parse_args(argv), "town-verify")
 
 
 if __name__ == "__main__":
