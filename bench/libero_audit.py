@@ -44,7 +44,7 @@ def main(argv: list[str] | None = None) -> int:
     failures = 0
     for method, profile in RUNS:
         interface = TownInterface(TownConfig(method=method, profile=profile), encoder=encoder)
-        encoder = encoder or interface.encoder
+        encoder = encoder if encoder is not None else interface.encoder
         by_kind: dict[str, Counter[str]] = {"original": Counter(), "language": Counter()}
         mismatches: list[dict[str, str]] = []
         start = time.perf_counter()

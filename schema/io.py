@@ -21,6 +21,7 @@ import os
 import re
 import struct
 import time
+import zlib
 from collections.abc import Iterator
 from dataclasses import dataclass
 from types import TracebackType
@@ -56,6 +57,8 @@ BodyRecord = TypeVar("BodyRecord", bound=Route | Step | Episode)
 StrPath: TypeAlias = str | os.PathLike[str]
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
+# Footer record: opcode (1) + length (8) + summary_start (8) + summary_offset_start (8) + summary_crc (4).
+_FOOTER_LENGTH = 29
 _MODELS: dict[str, type[Record]] = {
     KIND_RUN: RunHeader,
     KIND_ROUTE: Route,
@@ -71,6 +74,8 @@ _CONTAINER_ERRORS = (
     struct.error,
     UnicodeDecodeError,
     EOFError,
+    # A corrupted uncompressed-size field can ask zstd for petabytes; the damage is the file's.
+    MemoryError,
 )
 _VERSION = re.compile(r"([0-9]+)\.[0-9]+")
 
@@ -290,7 +295,10 @@ class _Scanner:
         self.footer_seen = False
 
     def messages(self) -> Iterator[_Message]:
-        records = StreamReader(self.handle, emit_chunks=True, validate_crcs=True).records
+        # No record can be longer than the file: a corrupted length field must not make the
+        # reader try to allocate it.
+        reader = StreamReader(self.handle, emit_chunks=True, validate_crcs=True, record_size_limit=self.size)
+        records = reader.records
         offset = 0
         while True:
             try:
@@ -314,6 +322,22 @@ class _Scanner:
         if end < self.size:
             problem = f"{self.size - end} unexpected bytes after the MCAP footer"
             raise _error(TraceError, self.path, f"byte {end}", problem)
+        self._check_summary_crc()
+
+    def _check_summary_crc(self) -> None:
+        """The footer's CRC of the summary section (the stream reader does not check it)."""
+        footer_at = self.size - len(MCAP_MAGIC) - _FOOTER_LENGTH
+        self.handle.seek(footer_at)
+        raw = self.handle.read(_FOOTER_LENGTH)
+        summary_start, _, crc = struct.unpack("<QQI", raw[9:])
+        if summary_start == 0 or crc == 0:
+            return
+        self.handle.seek(summary_start)
+        covered = self.handle.read(footer_at + _FOOTER_LENGTH - 4 - summary_start)
+        actual = zlib.crc32(covered)
+        if actual != crc:
+            problem = f"summary section corrupted: CRC {actual:#010x}, the footer records {crc:#010x}"
+            raise _error(TraceError, self.path, f"byte {summary_start}", problem)
 
     def _damage(self, offset: int, exc: BaseException) -> TraceError:
         if self.handle.tell() < self.size:
@@ -473,10 +497,20 @@ def _iter_records(path: str) -> Iterator[Record]:
         raise _error(TraceTruncatedError, path, "end of file", problem)
 
 
+class NonJsonConstant:
+    """Stands in for a NaN or Infinity token in raw mode: it validates as no type at all."""
+
+    def __init__(self, token: str) -> None:
+        self.token = token
+
+    def __repr__(self) -> str:
+        return self.token
+
+
 def _iter_raw(path: str) -> Iterator[RawMessage]:
     for message in _messages(path):
         try:
-            value = json.loads(message.data.decode("utf-8"))
+            value = json.loads(message.data.decode("utf-8"), parse_constant=NonJsonConstant)
         except ValueError as exc:
             raise _error(TraceError, path, message.where, f"invalid JSON: {exc}") from exc
         if not isinstance(value, dict):
@@ -498,7 +532,8 @@ def iter_trace(path: StrPath, *, validate: bool = True) -> Iterator[Record] | It
     or lacks the `TraceEnd`; `SchemaVersionError`: the header's major version is not
     `SCHEMA_MAJOR`; `TraceError` otherwise. With `validate=False`, yields `RawMessage`s (topic,
     MCAP sequence, JSON object) and checks only the container, truncation and that each message
-    is a JSON object: no topics, order, version, `TraceEnd` or model checks.
+    is a JSON object: no topics, order, version, `TraceEnd` or model checks; a NaN or Infinity
+    token comes back as a `NonJsonConstant`, which no model accepts.
     """
     name = os.fspath(path)
     return _iter_records(name) if validate else _iter_raw(name)

@@ -50,7 +50,7 @@ def run_demo(out_dir: Path) -> list[Path]:
     print(f"{'method':<11} {'profile':<7} {'bypass':>6} {'rejected':>8} {'authorized':>10} {'goal-match':>10}  trace")
     for method, profile in DEMO_RUNS:
         interface = TownInterface(TownConfig(method=method, profile=profile), encoder=encoder)
-        encoder = encoder or interface.encoder
+        encoder = encoder if encoder is not None else interface.encoder
         out = out_dir / (f"libero_{method}_{profile}.mcap" if method == "town" else f"libero_{method}.mcap")
         out.unlink(missing_ok=True)
         counts = route_all(interface, inputs, out, source="<builtin>/libero_tasks.jsonl")

@@ -94,12 +94,14 @@ class TownInterface:
         self.config = config or TownConfig()
         self._render = prompt_renderer(self.config.renderer)
         self.admission = build_admission(self.config.admission, self.config.manifest)
-        self.memory = memory or load_memory(self.config.memory)
+        self.memory = memory if memory is not None else load_memory(self.config.memory)
         self._contexts = {e.id: parse_context(e.context) for e in self.memory.entries}
         self.encoder: TextEncoder | None = None
         self._index: MemoryIndex | None = None
         if self.config.method != "base":
-            self.encoder = encoder or CachedEncoder(build_encoder(self.config.encoder, self.config.encoder_checkpoint))
+            if encoder is None:
+                encoder = CachedEncoder(build_encoder(self.config.encoder, self.config.encoder_checkpoint))
+            self.encoder = encoder
             vectors = self.encoder.encode([e.description for e in self.memory.entries])
             ids = [e.id for e in self.memory.entries]
             self._index = MemoryIndex(ids, np.asarray(vectors, dtype=np.float32), self.encoder.info)
@@ -116,7 +118,7 @@ class TownInterface:
             top_k=self.config.top_k,
             max_checks=self.config.max_checks,
             coefficients=self.config.coefficients,
-            encoder=self.encoder.info if self.encoder else None,
+            encoder=self.encoder.info if self.encoder is not None else None,
             memory=MemoryInfo(sha256=self.memory.sha256, entries=len(self.memory.entries), source=self.memory.source),
             admission=self.admission.info(),
         )
@@ -157,12 +159,14 @@ class TownInterface:
             checks, chosen = self._decide(task, task_sig, candidates, order, own.signature if own else None)
             laps["check_ns"] = clock.lap()
             if chosen is not None and self.config.method == "raw_append":
-                appended = self.memory.by_id(order[chosen - 1]).raw_plan
+                # An empty plan appends nothing: the route is rejected and runs Base.
+                appended = self.memory.by_id(order[chosen - 1]).raw_plan or None
             elif chosen is not None:
                 # None when the context is unrenderable: u* = l (only comparison methods get here;
                 # town's checker rejects empty contexts first).
                 capsule = own if self._strict_town else self._context_capsule(order[chosen - 1])
-        state: RouteState = "authorized" if capsule or appended else ("rejected" if admitted else "bypass")
+        authorized = capsule is not None or appended is not None
+        state: RouteState = "authorized" if authorized else ("rejected" if admitted else "bypass")
         chosen = chosen if state == "authorized" else None
         if capsule is not None:
             resolved, resolved_sig = capsule.text, capsule.signature

@@ -85,9 +85,22 @@ def _i3(route: Route, header: RunHeader) -> list[str]:
         reasons.append("admitted route in state bypass")
     if route.method == "base" and route.admitted:
         reasons.append("method base admitted the slow path")
+    elif route.method != "base" and route.admitted != _admits(header, route.label):
+        gate = header.admission.gate
+        reasons.append(f"admitted={route.admitted}, but gate {gate} gives g={int(not route.admitted)} for label "
+                       f"{route.label!r}")  # fmt: skip
     if route.method != header.method:
         reasons.append(f"route method {route.method} differs from the run header's {header.method}")
     return reasons
+
+
+def _admits(header: RunHeader, label: str | None) -> bool | None:
+    """g for a label under the header's gate: always_on admits; task_prior looks up its manifest."""
+    if header.admission.gate == "always_on":
+        return True
+    if label in header.admission.allow:
+        return True
+    return False if label in header.admission.skip else None
 
 
 def _c1(route: Route, header: RunHeader) -> list[str]:

@@ -74,9 +74,10 @@ class FileReport:
             self.fail(reason)
 
     def fail(self, reason: str) -> None:
-        """Mark the file unreadable or malformed (the first reason is kept)."""
+        """Mark the file unreadable or malformed (the first reason is kept, prefixed by the path)."""
         if self.error is None:
-            self.error = " ".join(reason.split())
+            reason = " ".join(reason.split())
+            self.error = reason if reason.startswith(f"{self.path}:") else f"{self.path}: {reason}"
 
     @property
     def exit_code(self) -> int:

@@ -11,6 +11,7 @@ MCAP summary says they hold steps or episodes (or that have no summary to ask).
 from __future__ import annotations
 
 import os
+import struct
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
@@ -60,8 +61,8 @@ def _has_episode_records(path: str) -> bool:
     try:
         with open(path, "rb") as handle:
             summary = make_reader(handle).get_summary()
-    except (McapError, OSError, ValueError, KeyError, EOFError):
-        return True
+    except (McapError, OSError, ValueError, KeyError, EOFError, struct.error, MemoryError):
+        return True  # damaged: the streaming pass reports how
     if summary is None or summary.statistics is None:
         return True
     topics = {c.id: c.topic for c in summary.channels.values()}
