@@ -245,6 +245,10 @@ class RawMessage(NamedTuple):
     # The MCAP message sequence (the writer puts the record's `seq` there).
     seq: int
     data: dict[str, Any]
+    # The message bytes as stored, and the encodings its channel and schema declare.
+    payload: bytes = b""
+    message_encoding: str = MESSAGE_ENCODING
+    schema_encoding: str = SCHEMA_ENCODING
 
 
 @dataclass(frozen=True)
@@ -483,7 +487,8 @@ def _iter_records(path: str) -> Iterator[Record]:
         if kind == KIND_RUN:
             _check_version(path, message.where, message.data)
         try:
-            record = _MODELS[kind].model_validate_json(message.data)
+            # strict: "true" is not a bool nor "1" an int, as the embedded JSON Schema says.
+            record = _MODELS[kind].model_validate_json(message.data, strict=True)
         except ValidationError as exc:
             raise _error(TraceError, path, message.where, _validation_problem(kind, exc)) from exc
         ended = kind == KIND_END
@@ -516,7 +521,9 @@ def _iter_raw(path: str) -> Iterator[RawMessage]:
         if not isinstance(value, dict):
             problem = f"message is a JSON {type(value).__name__}, expected an object"
             raise _error(TraceError, path, message.where, problem)
-        yield RawMessage(message.topic, message.sequence, value)
+        yield RawMessage(
+            message.topic, message.sequence, value, message.data, message.message_encoding, message.schema_encoding
+        )
 
 
 @overload

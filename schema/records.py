@@ -26,7 +26,8 @@ MethodName = Literal["base", "raw_append", "capsule_top1", "reranked", "town"]
 
 
 class _Record(BaseModel):
-    model_config = ConfigDict(frozen=True, extra="forbid", use_attribute_docstrings=True)
+    # NaN and infinities are not JSON; the writer never emits them and readers refuse them.
+    model_config = ConfigDict(frozen=True, extra="forbid", use_attribute_docstrings=True, allow_inf_nan=False)
 
 
 # ---------------------------------------------------------------------------------------------

@@ -10,12 +10,13 @@ from __future__ import annotations
 import argparse
 import os
 from collections.abc import Iterator, Sequence
+from dataclasses import dataclass
 from multiprocessing import get_context
 from pathlib import Path
 
 from schema.cli_support import Parser, run_guarded
 from schema.constants import TRACE_GLOB
-from schema.errors import UsageError
+from schema.errors import DataError, TownError, UsageError
 from verifier.report import FileReport, overall_exit, render_table, write_json, write_junit
 from verifier.scan import check_file
 
@@ -48,13 +49,30 @@ def trace_files(paths: Sequence[str]) -> list[Path]:
     return found
 
 
-def _check_one(args: tuple[str, bool, str | None, str | None, str | None]) -> FileReport:
-    path, recompute, memory, checkpoint, manifest = args
-    if not recompute:
-        return check_file(path)
-    from verifier.recompute import RecomputeInputs, Recomputer
+@dataclass(frozen=True)
+class _Failure:
+    """A worker's error, sent back as plain data (the error classes do not pickle)."""
 
-    return check_file(path, Recomputer(RecomputeInputs(memory, checkpoint, manifest)))
+    usage: bool
+    message: str
+
+
+def _check_one(args: tuple[str, bool, str | None, str | None, str | None]) -> FileReport | _Failure:
+    path, recompute, memory, checkpoint, manifest = args
+    try:
+        if not recompute:
+            return check_file(path)
+        from verifier.recompute import RecomputeInputs, Recomputer
+
+        return check_file(path, Recomputer(RecomputeInputs(memory, checkpoint, manifest)))
+    except TownError as err:
+        return _Failure(isinstance(err, UsageError), str(err))
+
+
+def _raise_failure(result: FileReport | _Failure) -> FileReport:
+    if isinstance(result, _Failure):
+        raise UsageError(result.message) if result.usage else DataError(result.message)
+    return result
 
 
 def check_paths(files: Sequence[Path], jobs: int, *, recompute: bool = False, memory: str | None = None,
@@ -62,10 +80,10 @@ def check_paths(files: Sequence[Path], jobs: int, *, recompute: bool = False, me
     """Reports in file order; with jobs > 1, files are checked in parallel worker processes."""
     work = [(str(f), recompute, memory, checkpoint, manifest) for f in files]
     if jobs <= 1 or len(work) == 1:
-        yield from map(_check_one, work)
+        yield from map(_raise_failure, map(_check_one, work))
         return
     with get_context("spawn").Pool(min(jobs, len(work))) as pool:
-        yield from pool.imap(_check_one, work)
+        yield from map(_raise_failure, pool.imap(_check_one, work))
 
 
 def run(args: argparse.Namespace) -> int:

@@ -105,7 +105,8 @@ def _merged(reports: Sequence[FileReport]) -> dict[str, Tally]:
 
 
 def render_table(reports: Sequence[FileReport], first: int = 3) -> str:
-    """The human-readable table: property, routes checked, violations, warnings, first offenders."""
+    """The human-readable table: property, checked (records for S1, episodes for I2, routes otherwise),
+    violations, warnings, first offenders."""
     merged = _merged(reports)
     routes = sum(r.routes for r in reports)
     lines = [f"{len(reports)} file(s), {routes} routes, {sum(r.episodes for r in reports)} episodes",
@@ -115,7 +116,7 @@ def render_table(reports: Sequence[FileReport], first: int = 3) -> str:
         if t is None and pid in ("R1", "I2"):
             continue
         t = t or Tally()
-        checked = routes if pid == "S1" else t.checked
+        checked = t.checked
         ids = ", ".join(dict.fromkeys(o.route_id or "-" for o in t.offenders[:first]))
         lines.append(f"{pid:<9}{checked:>9}{t.violations:>12}{t.warnings:>10}  {ids}")
     for report in reports:

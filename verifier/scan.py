@@ -19,9 +19,16 @@ from mcap.exceptions import McapError
 from mcap.reader import make_reader
 from pydantic import ValidationError
 
-from schema.constants import KIND_BY_TOPIC, SCHEMA_MAJOR, TOPIC_EPISODE, TOPIC_STEP
+from schema.constants import (
+    KIND_BY_TOPIC,
+    MESSAGE_ENCODING,
+    SCHEMA_ENCODING,
+    SCHEMA_MAJOR,
+    TOPIC_EPISODE,
+    TOPIC_STEP,
+)
 from schema.errors import TraceError
-from schema.io import iter_trace
+from schema.io import RawMessage, iter_trace
 from schema.records import MODEL_BY_KIND, Episode, Route, RunHeader, Step, TraceEnd
 from verifier.properties import CATALOGUE, w1_is_violation, w1_reasons
 from verifier.report import FileReport
@@ -51,6 +58,7 @@ class _State:
     closed_episodes: set[str] = field(default_factory=set)
     routes_in_episodes: set[str] = field(default_factory=set)
     last_route_id: str | None = None
+    headless: bool = False
 
     def s1(self, record_id: str | None, reason: str, malformed: bool = False) -> None:
         self.report.add("S1", record_id, reason, malformed=malformed)
@@ -77,7 +85,7 @@ def check_file(path: str | os.PathLike[str], recompute: Recompute | None = None)
     state = _State(report=report, keep_routes=_has_episode_records(name))
     try:
         for position, raw in enumerate(iter_trace(name, validate=False)):
-            _message(state, position, raw.topic, raw.seq, raw.data, recompute)
+            _message(state, position, raw, recompute)
     except TraceError as err:
         report.fail(str(err))
         report.add("S1", state.last_route_id, f"trace unreadable after {state.routes} routes: {err.problem}",
@@ -91,16 +99,22 @@ def check_file(path: str | os.PathLike[str], recompute: Recompute | None = None)
     return report
 
 
-def _message(state: _State, position: int, topic: str, seq: int, data: dict[str, object],
-             recompute: Recompute | None) -> None:  # fmt: skip
+def _message(state: _State, position: int, raw: RawMessage, recompute: Recompute | None) -> None:
+    state.report.checked("S1")
+    topic, seq = raw.topic, raw.seq
     kind = KIND_BY_TOPIC.get(topic)
-    raw_id = data.get("route_id")
+    raw_id = raw.data.get("route_id")
     record_id = raw_id if isinstance(raw_id, str) else None
     if kind is None:
         state.s1(record_id, f"record {position}: unknown topic {topic!r}", malformed=True)
         return
+    if (raw.message_encoding, raw.schema_encoding) != (MESSAGE_ENCODING, SCHEMA_ENCODING):
+        state.s1(record_id, f"record {position} ({topic}): encodings {raw.message_encoding}/{raw.schema_encoding}, "
+                 f"expected {MESSAGE_ENCODING}/{SCHEMA_ENCODING}", malformed=True)  # fmt: skip
+        return
     try:
-        record = MODEL_BY_KIND[kind].model_validate(data)
+        # strict, as the embedded JSON Schema: "true" is not a bool, "1" not an int, NaN not a number.
+        record = MODEL_BY_KIND[kind].model_validate_json(raw.payload, strict=True)
     except ValidationError as err:
         first = err.errors()[0]
         where = ".".join(str(p) for p in first["loc"]) or "<record>"
@@ -112,16 +126,22 @@ def _message(state: _State, position: int, topic: str, seq: int, data: dict[str,
         state.s1(record_id, f"record {position} comes after the trace_end record")
     if isinstance(record, RunHeader):
         _header(state, position, record)
+    elif isinstance(record, TraceEnd):
+        _end(state, record)
     elif state.header is None:
-        state.s1(record_id, f"record {position}: no run header before the first {kind} record", malformed=True)
+        if not state.headless:  # one finding, not one per record of the file
+            state.s1(record_id, f"record {position}: no usable run header before the first {kind} record", True)
+        state.headless = True
+        # Unchecked without a header, but counted, so that the trace_end comparison stays meaningful.
+        state.routes += isinstance(record, Route)
+        state.steps += isinstance(record, Step)
+        state.episodes += isinstance(record, Episode)
     elif isinstance(record, Route):
         _route(state, record, recompute)
     elif isinstance(record, Step):
         _step(state, record)
     elif isinstance(record, Episode):
         _episode(state, record)
-    elif isinstance(record, TraceEnd):
-        _end(state, record)
 
 
 def _sequence(state: _State, position: int, seq: int, mcap_seq: int, record_id: str | None) -> None:

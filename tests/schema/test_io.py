@@ -146,10 +146,14 @@ def test_writer_refuses_header_and_end(tmp_path: Path, record: Any) -> None:
         writer.write(record)
 
 
-def test_writer_refuses_nan_and_counts_nothing(tmp_path: Path) -> None:
+def test_nan_never_reaches_a_trace(tmp_path: Path) -> None:
+    # The records refuse NaN when built; a NaN slipped in without validation is refused by the writer.
+    with pytest.raises(ValueError, match="finite number"):
+        make_step(action=(math.nan,))
     with TraceWriter(tmp_path / "run.mcap", make_header()) as writer:
+        sneaked = make_step().model_copy(update={"action": (math.nan,)})
         with pytest.raises(ValueError, match="step seq 1"):
-            writer.write(make_step(action=(math.nan,)))
+            writer.write(sneaked)
         assert writer.records_written == 1 and writer.steps_written == 0
         assert writer.write(make_step()).seq == 1
 
