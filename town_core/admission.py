@@ -46,14 +46,18 @@ def load_manifest(name_or_path: str) -> Manifest:
         path = Path(name_or_path)
         if not path.is_file():
             raise UnknownNameError("manifest", name_or_path, sorted(BUILTIN_MANIFESTS))
-        text, source = path.read_text(encoding="utf-8"), str(path)
+        source = str(path)
+        try:
+            text = path.read_text(encoding="utf-8")
+        except (OSError, UnicodeDecodeError) as err:
+            raise ManifestFileError(source, "<file>", f"cannot read: {err.__class__.__name__}: {err}") from err
     try:
         manifest = Manifest.model_validate(json.loads(text))
     except json.JSONDecodeError as err:
         raise ManifestFileError(source, "<json>", f"not valid JSON at line {err.lineno}") from err
     except ValidationError as err:
         first = err.errors()[0]
-        raise ManifestFileError(source, ".".join(map(str, first["loc"])), first["msg"]) from err
+        raise ManifestFileError(source, ".".join(map(str, first["loc"])) or "<root>", first["msg"]) from err
     overlap = set(manifest.allow) & set(manifest.skip)
     if overlap:
         raise ManifestFileError(source, "allow", f"labels both allowed and skipped: {sorted(overlap)}")

@@ -43,7 +43,8 @@ def check_instruction(path: str, line: int, text: object) -> str:
         )
     bad = next((c for c in text if unicodedata.category(c) in {"Cc", "Cs"} and c != "\t"), None)
     if bad is not None:
-        raise InputRecordError(path, line, "instruction", f"contains control character U+{ord(bad):04X}")
+        what = "an unpaired surrogate" if unicodedata.category(bad) == "Cs" else "control character"
+        raise InputRecordError(path, line, "instruction", f"contains {what} U+{ord(bad):04X}")
     return text
 
 
@@ -83,7 +84,7 @@ def read_inputs(path: str | Path) -> list[RouteInput]:
         data = Path(path).read_bytes().removeprefix(b"\xef\xbb\xbf")
     except OSError as err:
         raise InputRecordError(name, 0, "<file>", f"cannot read: {err.strerror or err}") from err
-    jsonl = name.endswith(JSONL_SUFFIXES)
+    jsonl = name.lower().endswith(JSONL_SUFFIXES)
     inputs: list[RouteInput] = []
     for number, raw_bytes in enumerate(data.split(b"\n"), start=1):
         try:

@@ -50,7 +50,8 @@ class MemoryFile(BaseModel):
     model_config = ConfigDict(frozen=True, extra="forbid")
 
     format: str
-    version: int
+    # strict: "1" or true are not version 1.
+    version: int = Field(strict=True)
     license: str = ""
     description: str = ""
     entries: tuple[MemoryEntry, ...] = Field(min_length=1)

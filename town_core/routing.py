@@ -9,7 +9,7 @@ from pathlib import Path
 
 from tqdm import tqdm
 
-from schema.errors import InputRecordError
+from schema.errors import InputRecordError, UsageError
 from town_core.admission import LabelError
 from town_core.inputs import RouteInput
 from town_core.interface import TownInterface
@@ -32,8 +32,14 @@ def route_all(interface: TownInterface, inputs: Sequence[RouteInput], out: Path,
     """
     check_labels(interface, inputs, source)
     counts: Counter[str] = Counter()
-    out.parent.mkdir(parents=True, exist_ok=True)
-    with interface.open_trace(out) as writer:
+    if out.is_dir():
+        raise UsageError(f"{out} is a folder; --out names the trace file to write")
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        writer = interface.open_trace(out)
+    except OSError as err:
+        raise UsageError(f"cannot write {out}: {err.strerror or err}") from err
+    with writer:
         for item in tqdm(inputs, desc=f"route {out.name}", unit="route", file=sys.stderr, disable=None, leave=False):
             resolution = interface.resolve(item.instruction, label=item.label, input_id=item.input_id)
             writer.write(resolution.route)
