@@ -46,6 +46,11 @@ def build_parser() -> argparse.ArgumentParser:
 
     add_arguments(verify)
 
+    stats = sub.add_parser("stats", help="Wilson intervals, Fisher and McNemar tests from published counts")
+    from verifier.stats_cli import add_arguments as add_stats_arguments
+
+    add_stats_arguments(stats)
+
     demo = sub.add_parser(
         "demo", help="the main job: route the embedded LIBERO tasks with each method into traces/, then verify"
     )
@@ -102,7 +107,13 @@ def cmd_verify(args: argparse.Namespace) -> int:
     return run(args)
 
 
-COMMANDS = {"route": cmd_route, "verify": cmd_verify, "demo": cmd_demo}
+def cmd_stats(args: argparse.Namespace) -> int:
+    from verifier.stats_cli import run
+
+    return run(args)
+
+
+COMMANDS = {"route": cmd_route, "verify": cmd_verify, "stats": cmd_stats, "demo": cmd_demo}
 
 
 def main(argv: Sequence[str] | None = None) -> int:
