@@ -51,6 +51,10 @@ def build_parser() -> argparse.ArgumentParser:
 
     add_stats_arguments(stats)
 
+    report = sub.add_parser("report", help="Markdown + HTML audit report with the paper's tables, tests and plots")
+    report.add_argument("paths", nargs="+", help="trace files or folders, or one .duckdb audit database")
+    report.add_argument("--out", required=True, help="folder for report.md, report.html and the PNG plots")
+
     demo = sub.add_parser(
         "demo", help="the main job: route the embedded LIBERO tasks with each method into traces/, then verify"
     )
@@ -113,7 +117,18 @@ def cmd_stats(args: argparse.Namespace) -> int:
     return run(args)
 
 
-COMMANDS = {"route": cmd_route, "verify": cmd_verify, "stats": cmd_stats, "demo": cmd_demo}
+def cmd_report(args: argparse.Namespace) -> int:
+    from verifier.audit_report import write_report
+
+    for raw in args.paths:
+        if not Path(raw).exists():
+            raise UsageError(f"{raw}: no such file or folder")
+    written = write_report(args.paths, Path(args.out))
+    print(f"wrote {len(written)} files to {args.out}: {', '.join(p.name for p in written)}")
+    return EXIT_OK
+
+
+COMMANDS = {"route": cmd_route, "verify": cmd_verify, "stats": cmd_stats, "report": cmd_report, "demo": cmd_demo}
 
 
 def main(argv: Sequence[str] | None = None) -> int:
