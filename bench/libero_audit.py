@@ -4,8 +4,11 @@
 
 For each (method, profile) it reports routes per state and the share of authorized routes whose
 capsule names the original task's bddl goal object and target (`raw_append` has no capsule: its
-authorized routes append a raw plan). LIBERO-Plus rewrites are read from the given folder and
-never copied. Under `strict` every authorization must match its goal; the script exits 1 if not.
+authorized routes append a raw plan), and how many authorized capsules stand for an instruction
+the parser flags as not representable (a location clause the capsule drops, a second task,
+chatter): those name the goal's words but not necessarily its object (which of two bowls).
+LIBERO-Plus rewrites are read from the given folder and never copied. Under `strict` every
+authorization must match its goal; the script exits 1 if not.
 """
 
 from __future__ import annotations
@@ -52,6 +55,10 @@ def main(argv: list[str] | None = None) -> int:
             route = interface.resolve(str(row["eval_instruction"])).route
             counts = by_kind[str(row["kind"])]
             counts[route.state] += 1
+            if route.capsule is not None and route.task.issues:
+                # Authorized although the parser says the capsule cannot represent the instruction
+                # (a dropped location clause, a second task, chatter): correct words, wrong task.
+                counts["authorized_with_issues"] += 1
             if route.capsule is not None:
                 ok = capsule_matches_goal(route.capsule.object, route.capsule.target, row["goal"])  # type: ignore[arg-type]
                 counts["goal_match" if ok else "goal_mismatch"] += 1
