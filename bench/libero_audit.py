@@ -89,7 +89,8 @@ def main(argv: list[str] | None = None) -> int:
         print(
             f"{method:<10} {profile:<6} bypass {total['bypass']:>5} rejected {total['rejected']:>5} "
             f"authorized {total['authorized']:>5}  goal-match {total['goal_match']}/{authorized_capsules}"
-            f" ({share:.1%})  [originals: {dict(by_kind['original'])}]  {elapsed:.1f}s"
+            f" ({share:.1%})  despite parser issues {total['authorized_with_issues']}"
+            f"  [originals: {dict(by_kind['original'])}]  {elapsed:.1f}s"
         )
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(report, indent=1) + "\n", encoding="utf-8")
