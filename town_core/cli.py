@@ -51,6 +51,11 @@ def build_parser() -> argparse.ArgumentParser:
 
     add_stats_arguments(stats)
 
+    from verifier.db_cli import add_db_arguments, add_sql_arguments
+
+    add_db_arguments(sub.add_parser("db", help="build the DuckDB audit database from traces, or export it as Parquet"))
+    add_sql_arguments(sub.add_parser("sql", help="SQL over traces or an audit database; no query: list the tables"))
+
     report = sub.add_parser("report", help="Markdown + HTML audit report with the paper's tables, tests and plots")
     report.add_argument("paths", nargs="+", help="trace files or folders, or one .duckdb audit database")
     report.add_argument("--out", required=True, help="folder for report.md, report.html and the PNG plots")
@@ -128,7 +133,27 @@ def cmd_report(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
-COMMANDS = {"route": cmd_route, "verify": cmd_verify, "stats": cmd_stats, "report": cmd_report, "demo": cmd_demo}
+def cmd_db(args: argparse.Namespace) -> int:
+    from verifier.db_cli import run_db
+
+    return run_db(args)
+
+
+def cmd_sql(args: argparse.Namespace) -> int:
+    from verifier.db_cli import run_sql
+
+    return run_sql(args)
+
+
+COMMANDS = {
+    "route": cmd_route,
+    "verify": cmd_verify,
+    "db": cmd_db,
+    "sql": cmd_sql,
+    "stats": cmd_stats,
+    "report": cmd_report,
+    "demo": cmd_demo,
+}
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -1,0 +1,742 @@
+"""The DuckDB audit database: trace files loaded into typed tables, with views that answer the audit.
+
+    result = build(["traces/"], Path("audit.duckdb"))       # incremental: known files are skipped
+    columns, rows = query(Path("audit.duckdb"), "SELECT * FROM route_audit")
+
+Tables (`TABLES`): `runs` (one row per trace file, keyed by the SHA-256 of its bytes), `routes`,
+`candidates`, `checks` (keyed by the route key file_sha256, run_id, route_id, seq), `episodes` and
+`steps` (keyed by file_sha256, run_id, episode_id), and `loaded_files` (when and how fast each file
+was loaded). Views (`VIEWS`): `route_audit`, `sr_by_cell`, `paired_outcomes`.
+
+Loading streams each file with `schema.io.iter_trace` (so every row comes from a validated record),
+gathers rows in batches of about `BATCH_ROWS` and hands each batch to DuckDB's appender, which
+bench/db_load.py measured fastest here: ahead of a numpy column scan, NDJSON through `read_json`,
+CSV through `read_csv` and `executemany`. Parsing the records costs more than inserting them.
+
+A file is loaded in one transaction: a file that breaks mid-stream leaves no row behind, and `build`
+stops with a `LoadError` naming it, with every earlier file committed. With `jobs > 1`, worker
+processes load files into private staging databases in parallel, and the main process copies each
+staged file in one transaction, in the order the files were given.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+import tempfile
+import time
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
+from dataclasses import dataclass
+from multiprocessing import get_context
+from pathlib import Path
+from typing import Any, NamedTuple, TypeAlias
+
+import duckdb
+import numpy as np
+from tqdm import tqdm
+
+from schema.errors import DataError, TraceError, UsageError
+from schema.hashing import sha256_file
+from schema.io import iter_trace
+from schema.records import Episode, Route, RunHeader, Step
+
+StrPath: TypeAlias = str | os.PathLike[str]
+Source: TypeAlias = StrPath | Sequence[StrPath]
+Row: TypeAlias = tuple[Any, ...]
+
+# Rows (all tables together) gathered before one bulk insert: large enough that the per-insert
+# cost vanishes, small enough that a batch stays a few tens of MB.
+BATCH_ROWS = 50_000
+# DuckDB files start with an 8-byte checksum, then this magic.
+_DUCKDB_MAGIC = b"DUCK"
+# The catalog alias a staged file is attached under while it is copied.
+_STAGE = "town_staged"
+
+_KEY = (("file_sha256", "VARCHAR"), ("run_id", "VARCHAR"))
+_ROUTE_KEY = (*_KEY, ("route_id", "VARCHAR"), ("seq", "BIGINT"))
+_EPISODE_KEY = (*_KEY, ("episode_id", "VARCHAR"))
+
+
+class Table(NamedTuple):
+    """One table of the audit database: its columns (name, DuckDB type) and its key."""
+
+    name: str
+    columns: tuple[tuple[str, str], ...]
+    key: tuple[str, ...]
+    # Whether the key is enforced (an index costs load time; the route and step keys are unique by
+    # construction of `seq`, which the verifier checks).
+    enforced: bool = False
+
+
+RUNS = Table("runs", (
+    ("file_sha256", "VARCHAR"), ("path", "VARCHAR"), ("run_id", "VARCHAR"), ("shard", "INTEGER"),
+    ("schema_version", "VARCHAR"), ("software_version", "VARCHAR"), ("method", "VARCHAR"), ("profile", "VARCHAR"),
+    ("renderer", "VARCHAR"), ("top_k", "INTEGER"), ("max_checks", "INTEGER"),
+    ("alpha_clip", "DOUBLE"), ("alpha_obj", "DOUBLE"), ("alpha_tgt", "DOUBLE"), ("alpha_ctx", "DOUBLE"),
+    ("lambda_obj", "DOUBLE"), ("lambda_tgt", "DOUBLE"), ("eta", "DOUBLE"),
+    ("encoder_id", "VARCHAR"), ("encoder_weights_sha256", "VARCHAR"), ("encoder_dim", "INTEGER"),
+    ("memory_sha256", "VARCHAR"), ("memory_entries", "INTEGER"), ("memory_source", "VARCHAR"),
+    ("admission_gate", "VARCHAR"), ("manifest_name", "VARCHAR"), ("manifest_sha256", "VARCHAR"),
+    ("policy_id", "VARCHAR"), ("policy_sha256", "VARCHAR"), ("mujoco_version", "VARCHAR"),
+    ("created_unix_ns", "BIGINT"), ("routes", "BIGINT"), ("steps", "BIGINT"), ("episodes", "BIGINT"),
+), ("file_sha256",), enforced=True)  # fmt: skip
+ROUTES = Table("routes", (
+    *_ROUTE_KEY, ("input_id", "VARCHAR"), ("label", "VARCHAR"), ("method", "VARCHAR"), ("instruction", "VARCHAR"),
+    ("base_prompt", "VARCHAR"), ("base_prompt_sha256", "VARCHAR"),
+    ("resolved_instruction", "VARCHAR"), ("resolved_instruction_sha256", "VARCHAR"),
+    ("resolved_prompt", "VARCHAR"), ("resolved_prompt_sha256", "VARCHAR"),
+    ("state", "VARCHAR"), ("admitted", "BOOLEAN"), ("authorized_rank", "INTEGER"), ("authorized_entry_id", "VARCHAR"),
+    ("appended_text", "VARCHAR"), ("capsule_text", "VARCHAR"), ("capsule_fields_from", "VARCHAR"),
+    ("task_obj", "VARCHAR"), ("task_rel", "VARCHAR"), ("task_tgt", "VARCHAR"), ("task_template", "VARCHAR"),
+    ("task_issues", "VARCHAR[]"), ("resolved_obj", "VARCHAR"), ("resolved_rel", "VARCHAR"), ("resolved_tgt", "VARCHAR"),
+    ("signature_preserved", "BOOLEAN"), ("n_candidates", "INTEGER"),
+    ("retrievals", "INTEGER"), ("scores", "INTEGER"), ("checks", "INTEGER"), ("renders", "INTEGER"),
+    ("resolutions", "INTEGER"), ("parse_ns", "BIGINT"), ("encode_ns", "BIGINT"), ("retrieve_ns", "BIGINT"),
+    ("score_ns", "BIGINT"), ("check_ns", "BIGINT"), ("render_ns", "BIGINT"),
+), tuple(c for c, _ in _ROUTE_KEY))  # fmt: skip
+CANDIDATES = Table("candidates", (
+    *_ROUTE_KEY, ("clip_rank", "INTEGER"), ("order_rank", "INTEGER"), ("entry_id", "VARCHAR"),
+    ("similarity", "DOUBLE"), ("ctx_object", "VARCHAR"), ("ctx_relation", "VARCHAR"), ("ctx_target", "VARCHAR"),
+    ("y_obj", "VARCHAR"), ("y_tgt", "VARCHAR"), ("m_obj", "DOUBLE"), ("m_tgt", "DOUBLE"), ("m_ctx", "DOUBLE"),
+    ("r_obj", "TINYINT"), ("r_tgt", "TINYINT"), ("score", "DOUBLE"),
+), (*(c for c, _ in _ROUTE_KEY), "clip_rank"))  # fmt: skip
+CHECKS = Table("checks", (
+    *_ROUTE_KEY, ("rank", "INTEGER"), ("entry_id", "VARCHAR"), ("eligible", "BOOLEAN"), ("reasons", "VARCHAR[]"),
+), (*(c for c, _ in _ROUTE_KEY), "rank"))  # fmt: skip
+EPISODES = Table("episodes", (
+    *_EPISODE_KEY, ("seq", "BIGINT"), ("route_id", "VARCHAR"), ("backend", "VARCHAR"), ("suite", "VARCHAR"),
+    ("task", "VARCHAR"), ("axis", "VARCHAR"), ("cell", "VARCHAR"), ("seed", "BIGINT"),
+    ("initial_state_sha256", "VARCHAR"), ("steps", "BIGINT"), ("success", "BOOLEAN"),
+), tuple(c for c, _ in _EPISODE_KEY))  # fmt: skip
+STEPS = Table("steps", (
+    *_EPISODE_KEY, ("t", "BIGINT"), ("seq", "BIGINT"), ("route_id", "VARCHAR"), ("prompt_sha256", "VARCHAR"),
+    ("state_sha256", "VARCHAR"), ("generator", "VARCHAR"), ("generator_sha256", "VARCHAR"), ("action", "DOUBLE[]"),
+), (*(c for c, _ in _EPISODE_KEY), "t"))  # fmt: skip
+LOADED_FILES = Table("loaded_files", (
+    ("file_sha256", "VARCHAR"), ("path", "VARCHAR"), ("bytes", "BIGINT"), ("records", "BIGINT"),
+    ("loaded_unix_ns", "BIGINT"), ("load_seconds", "DOUBLE"),
+), ("file_sha256",), enforced=True)  # fmt: skip
+TABLES = (RUNS, ROUTES, CANDIDATES, CHECKS, EPISODES, STEPS, LOADED_FILES)
+# Tables whose rows come from a file's records, in the order a staged file is copied.
+_BODY_TABLES = (ROUTES, CANDIDATES, CHECKS, EPISODES, STEPS)
+
+# Exact-Base restorations compare the logged hashes (the verifier's I1 also recomputes P(l)).
+VIEWS = {
+    "route_audit": """
+SELECT r.method, u.profile, r.state, count(DISTINCT r.file_sha256) AS files, count(*) AS routes,
+  count(*) FILTER (WHERE r.state <> 'authorized' AND r.resolved_prompt_sha256 = r.base_prompt_sha256)
+    AS exact_base_restorations,
+  count(*) FILTER (WHERE r.state <> 'authorized' AND r.resolved_prompt_sha256 <> r.base_prompt_sha256)
+    AS base_mismatches,
+  count(*) FILTER (WHERE r.state = 'authorized' AND r.signature_preserved) AS authorized_signature_kept,
+  count(*) FILTER (WHERE r.state = 'authorized' AND NOT r.signature_preserved) AS authorized_signature_changed
+FROM routes r JOIN runs u USING (file_sha256)
+GROUP BY r.method, u.profile, r.state
+ORDER BY r.method, u.profile, r.state""",
+    "sr_by_cell": """
+SELECT u.method, u.profile, e.suite, e.axis, e.cell, count(*) AS episodes, count(e.success) AS judged,
+  count(*) FILTER (WHERE e.success) AS successes,
+  count(*) FILTER (WHERE e.success) / nullif(count(e.success), 0) AS success_rate
+FROM episodes e JOIN runs u USING (file_sha256)
+GROUP BY u.method, u.profile, e.suite, e.axis, e.cell
+ORDER BY u.method, u.profile, e.suite, e.axis, e.cell""",
+    # Arms are (method, profile); each unordered pair of arms appears once, lower arm first.
+    "paired_outcomes": """
+WITH arm AS (
+  SELECT e.*, u.method, u.profile FROM episodes e JOIN runs u USING (file_sha256)
+  WHERE e.initial_state_sha256 IS NOT NULL)
+SELECT a.method AS method_a, a.profile AS profile_a, b.method AS method_b, b.profile AS profile_b,
+  a.suite, a.task, a.axis, a.cell, a.initial_state_sha256, a.episode_id AS episode_a, b.episode_id AS episode_b,
+  a.success AS success_a, b.success AS success_b
+FROM arm a JOIN arm b ON a.initial_state_sha256 = b.initial_state_sha256
+  AND a.suite IS NOT DISTINCT FROM b.suite AND a.task IS NOT DISTINCT FROM b.task
+  AND a.axis IS NOT DISTINCT FROM b.axis AND a.cell IS NOT DISTINCT FROM b.cell
+  AND (a.method < b.method OR (a.method = b.method AND a.profile < b.profile))""",
+}
+
+
+# ---------------------------------------------------------------------------------------------
+# Errors and results
+# ---------------------------------------------------------------------------------------------
+
+
+class AuditDatabaseError(DataError):
+    """A database file that cannot be opened as a `town` audit database."""
+
+    def __init__(self, path: str, problem: str) -> None:
+        self.path, self.problem = path, problem
+        super().__init__(f"{path}: {problem}")
+
+
+class LoadError(DataError):
+    """A trace file that could not be loaded; nothing of it was kept, earlier files stay committed."""
+
+    def __init__(self, path: str, where: str, problem: str, committed: tuple[LoadedFile, ...] = ()) -> None:
+        self.path, self.where, self.problem, self.committed = path, where, problem, committed
+        super().__init__(f"{path}: {where}: {problem}; nothing of this file was loaded")
+
+
+class SqlError(UsageError):
+    """A query DuckDB refused (syntax, unknown table or column, a failed cast)."""
+
+
+@dataclass(frozen=True)
+class LoadedFile:
+    """One trace file loaded by `build`."""
+
+    path: str
+    sha256: str
+    routes: int
+    steps: int
+    episodes: int
+    # Rows added to every table together (runs and loaded_files included).
+    rows: int
+    seconds: float
+
+
+@dataclass(frozen=True)
+class SkippedFile:
+    """A trace file `build` did not load because its content is already in the database."""
+
+    path: str
+    sha256: str
+    # Path under which the same bytes were loaded (earlier, or earlier in this build).
+    loaded_as: str
+
+
+@dataclass(frozen=True)
+class BuildResult:
+    """What one `build` did."""
+
+    database: str
+    loaded: tuple[LoadedFile, ...]
+    skipped: tuple[SkippedFile, ...]
+    seconds: float
+
+    @property
+    def routes(self) -> int:
+        """Routes loaded by this build."""
+        return sum(f.routes for f in self.loaded)
+
+    @property
+    def rows(self) -> int:
+        """Rows added by this build, all tables together."""
+        return sum(f.rows for f in self.loaded)
+
+
+# ---------------------------------------------------------------------------------------------
+# Record -> rows
+# ---------------------------------------------------------------------------------------------
+
+
+def _run_row(header: RunHeader, sha: str, path: str, counts: tuple[int, int, int]) -> Row:
+    c, enc, mem, adm, pol = header.coefficients, header.encoder, header.memory, header.admission, header.policy
+    return (
+        sha, path, header.run_id, header.shard, header.schema_version, header.software_version, header.method,
+        header.profile, header.renderer, header.top_k, header.max_checks,
+        c.alpha_clip, c.alpha_obj, c.alpha_tgt, c.alpha_ctx, c.lambda_obj, c.lambda_tgt, c.eta,
+        enc.encoder_id if enc else None, enc.weights_sha256 if enc else None, enc.dim if enc else None,
+        mem.sha256 if mem else None, mem.entries if mem else None, mem.source if mem else None,
+        adm.gate, adm.manifest_name, adm.manifest_sha256, pol.policy_id if pol else None,
+        pol.parameter_sha256 if pol else None, header.mujoco_version, header.created_unix_ns, *counts,
+    )  # fmt: skip
+
+
+class _Batch:
+    """Rows of the body tables gathered for one bulk insert."""
+
+    def __init__(self, sha: str, run_id: str) -> None:
+        self.sha, self.run_id = sha, run_id
+        self.rows: dict[str, list[Row]] = {t.name: [] for t in _BODY_TABLES}
+        self.size = 0
+
+    def add_route(self, r: Route) -> None:
+        key = (self.sha, self.run_id, r.route_id, r.seq)
+        cap, ts, rs, b, tm = r.capsule, r.task_signature, r.resolved_signature, r.budget, r.timings
+        self.rows["routes"].append((
+            *key, r.input_id, r.label, r.method, r.instruction, r.base_prompt, r.base_prompt_sha256,
+            r.resolved_instruction, r.resolved_instruction_sha256, r.resolved_prompt, r.resolved_prompt_sha256,
+            r.state, r.admitted, r.authorized_rank, r.authorized_entry_id, r.appended_text,
+            cap.text if cap else None, cap.fields_from if cap else None, ts.obj, ts.rel, ts.tgt, r.task.template,
+            list(r.task.issues), rs.obj, rs.rel, rs.tgt, r.signature_preserved, len(r.candidates),
+            b.retrievals, b.scores, b.checks, b.renders, b.resolutions,
+            tm.parse_ns, tm.encode_ns, tm.retrieve_ns, tm.score_ns, tm.check_ns, tm.render_ns,
+        ))  # fmt: skip
+        # order_rank: 1-based position in the inspection order (None: the order does not name it).
+        position = {entry_id: i for i, entry_id in enumerate(r.order, start=1)}
+        candidates = self.rows["candidates"]
+        for c in r.candidates:
+            h = c.context
+            candidates.append((
+                *key, c.clip_rank, position.get(c.entry_id), c.entry_id, c.similarity, h.object, h.relation,
+                h.target, c.y_obj, c.y_tgt, c.m_obj, c.m_tgt, c.m_ctx, c.r_obj, c.r_tgt, c.score,
+            ))  # fmt: skip
+        checks = self.rows["checks"]
+        for k in r.checks:
+            checks.append((*key, k.rank, k.entry_id, k.eligible, list(k.reasons)))
+        self.size += 1 + len(r.candidates) + len(r.checks)
+
+    def add_step(self, s: Step) -> None:
+        self.rows["steps"].append((
+            self.sha, self.run_id, s.episode_id, s.t, s.seq, s.route_id, s.prompt_sha256, s.state_sha256,
+            s.generator, s.generator_sha256, list(s.action),
+        ))  # fmt: skip
+        self.size += 1
+
+    def add_episode(self, e: Episode) -> None:
+        self.rows["episodes"].append((
+            self.sha, self.run_id, e.episode_id, e.seq, e.route_id, e.backend, e.suite, e.task, e.axis, e.cell,
+            e.seed, e.initial_state_sha256, e.steps, e.success,
+        ))  # fmt: skip
+        self.size += 1
+
+    def flush(self, con: duckdb.DuckDBPyConnection) -> None:
+        for table in _BODY_TABLES:
+            rows = self.rows[table.name]
+            if rows:
+                _insert(con, table, rows)
+                rows.clear()
+        self.size = 0
+
+
+# DuckDB's appender converts each value to its column's type as it buffers it; measured faster
+# here than a numpy column scan typed from every value (the scan is the fallback for duckdb < 2).
+_HAS_APPENDER = hasattr(duckdb.DuckDBPyConnection, "appender")
+
+
+def _insert(con: duckdb.DuckDBPyConnection, table: Table, rows: list[Row]) -> None:
+    """One bulk insert of `rows` into `table`, each value cast to its column's type."""
+    if _HAS_APPENDER:
+        with con.appender(table.name) as appender:
+            appender.append_rows(rows)
+        return
+    n = len(rows)
+    # fromiter keeps each list value (task_issues, reasons, action) as one element, where np.array
+    # would turn equal-length lists into a second dimension.
+    columns = {
+        name: np.fromiter(values, dtype=object, count=n)
+        for (name, _), values in zip(table.columns, zip(*rows, strict=True), strict=True)
+    }
+    con.register("town_batch", columns)
+    try:
+        names = ", ".join(name for name, _ in table.columns)
+        con.execute(f"INSERT INTO {table.name} ({names}) SELECT {names} FROM town_batch")
+    finally:
+        con.unregister("town_batch")
+
+
+# What a value the database cannot hold raises (an integer beyond BIGINT, a lone surrogate).
+_INSERT_ERRORS = (duckdb.Error, OverflowError, UnicodeError)
+
+
+@dataclass(frozen=True)
+class _Counts:
+    routes: int
+    steps: int
+    episodes: int
+    rows: int
+    records: int
+    seconds: float
+
+
+def _load_file(con: duckdb.DuckDBPyConnection, path: Path, sha: str, batch_rows: int,
+               on_routes: Callable[[int], object] | None = None) -> _Counts:  # fmt: skip
+    """Insert every record of one trace inside the caller's open transaction on `con`.
+
+    Raises the `TraceError` of `iter_trace` at the first damage, and `LoadError` when the database
+    refuses a value; the caller rolls back.
+    """
+    started = time.perf_counter()
+    header: RunHeader | None = None
+    batch: _Batch | None = None
+    routes = steps = episodes = rows = records = pending = 0
+    # Positions (as iter_trace counts records) of the first and last record in the batch.
+    first = last = 0
+
+    def flush() -> None:
+        nonlocal rows, pending, first
+        assert batch is not None
+        rows += batch.size
+        try:
+            batch.flush(con)
+        except _INSERT_ERRORS as err:
+            problem = f"rejected by the database: {_one_line(err)}"
+            raise LoadError(str(path), f"records {first} to {last}", problem) from err
+        if on_routes is not None:
+            on_routes(pending)
+        pending, first = 0, 0
+
+    for record in iter_trace(path):
+        records += 1
+        if isinstance(record, RunHeader):
+            header, batch = record, _Batch(sha, record.run_id)
+            continue
+        if not isinstance(record, Route | Step | Episode):
+            continue  # the TraceEnd: its counts are the verifier's to check
+        assert batch is not None  # iter_trace yields the header first
+        last = records - 1
+        first = first or last
+        if isinstance(record, Route):
+            batch.add_route(record)
+            routes += 1
+            pending += 1
+        elif isinstance(record, Step):
+            batch.add_step(record)
+            steps += 1
+        else:
+            batch.add_episode(record)
+            episodes += 1
+        if batch.size >= batch_rows:
+            flush()
+    assert header is not None and batch is not None  # iter_trace raises on a trace without them
+    flush()
+    resolved = str(path.resolve())
+    seconds = time.perf_counter() - started
+    try:
+        con.execute(f"INSERT INTO runs VALUES ({', '.join('?' * len(RUNS.columns))})",
+                    _run_row(header, sha, resolved, (routes, steps, episodes)))  # fmt: skip
+        con.execute("INSERT INTO loaded_files VALUES (?, ?, ?, ?, ?, ?)",
+                    (sha, resolved, path.stat().st_size, records, time.time_ns(), seconds))  # fmt: skip
+    except _INSERT_ERRORS as err:
+        raise LoadError(str(path), "record 0 (run header)", f"rejected by the database: {_one_line(err)}") from err
+    return _Counts(routes, steps, episodes, rows + 2, records, seconds)
+
+
+# ---------------------------------------------------------------------------------------------
+# Opening a database
+# ---------------------------------------------------------------------------------------------
+
+
+def _ddl(table: Table, enforce: bool) -> str:
+    columns = [f"{name} {kind}" for name, kind in table.columns]
+    if table.enforced and enforce:
+        columns.append(f"PRIMARY KEY ({', '.join(table.key)})")
+    return f"CREATE TABLE IF NOT EXISTS {table.name} ({', '.join(columns)})"
+
+
+def _one_line(err: BaseException) -> str:
+    """DuckDB's message without its source-context lines ("LINE 1: ..." and the caret)."""
+    head = str(err).split("\n\n", 1)[0]
+    return " ".join(line.strip() for line in head.splitlines() if line.strip())
+
+
+def _connect(path: str, *, read_only: bool = False) -> duckdb.DuckDBPyConnection:
+    try:
+        return duckdb.connect(path, read_only=read_only)
+    except duckdb.Error as err:
+        raise AuditDatabaseError(path, f"cannot open as a DuckDB database: {_one_line(err)}") from err
+
+
+def _prepare(con: duckdb.DuckDBPyConnection, where: str, *, views: bool = True, enforce: bool = True) -> None:
+    """Create the tables and views, or check that an existing database has exactly this layout."""
+    existing: dict[str, list[tuple[str, str]]] = {}
+    for table, column, kind in con.execute(
+        "SELECT table_name, column_name, data_type FROM information_schema.columns"
+        " WHERE table_catalog = current_database() AND table_schema = 'main' ORDER BY table_name, ordinal_position"
+    ).fetchall():
+        existing.setdefault(table, []).append((column, kind))
+    for table in TABLES:
+        found = existing.get(table.name)
+        if found is not None and found != list(table.columns):
+            shown, expected = (", ".join(f"{c} {k}" for c, k in cols) for cols in (found, table.columns))
+            problem = f"table {table.name} has columns {shown}, expected {expected}: made by another version"
+            raise AuditDatabaseError(where, problem)
+        con.execute(_ddl(table, enforce))
+    if views:
+        for name, sql in VIEWS.items():
+            con.execute(f"CREATE OR REPLACE VIEW {name} AS {sql}")
+    _typed_from_all_values(con)
+
+
+def _typed_from_all_values(con: duckdb.DuckDBPyConnection) -> None:
+    # DuckDB types a numpy object column from a sample of its values by default: a column whose
+    # first thousand values are NULL would fail to load the strings after them.
+    con.execute(f"SET pandas_analyze_sample = {2**40}")
+
+
+def is_database(path: StrPath) -> bool:
+    """Whether `path` is a DuckDB database file (by its magic bytes, whatever its name)."""
+    try:
+        with open(path, "rb") as handle:
+            return handle.read(12)[8:12] == _DUCKDB_MAGIC
+    except OSError:
+        return False
+
+
+# ---------------------------------------------------------------------------------------------
+# Building
+# ---------------------------------------------------------------------------------------------
+
+
+def _sql_string(text: str) -> str:
+    return "'" + text.replace("'", "''") + "'"
+
+
+def _hash(path: Path) -> str:
+    try:
+        return sha256_file(path)
+    except OSError as err:
+        raise LoadError(str(path), "file", f"unreadable: {err.strerror or err}") from err
+
+
+def _load_direct(con: duckdb.DuckDBPyConnection, path: Path, sha: str, batch_rows: int,
+                 on_routes: Callable[[int], object], committed: tuple[LoadedFile, ...]) -> LoadedFile:  # fmt: skip
+    """Load one file in its own transaction on `con`."""
+    con.begin()
+    try:
+        counts = _load_file(con, path, sha, batch_rows, on_routes)
+        con.commit()
+    except TraceError as err:
+        con.rollback()
+        raise LoadError(err.path, err.where, err.problem, committed) from err
+    except LoadError as err:
+        con.rollback()
+        raise LoadError(err.path, err.where, err.problem, committed) from err
+    except OSError as err:
+        con.rollback()
+        raise LoadError(str(path), "file", f"unreadable: {err.strerror or err}", committed) from err
+    except BaseException:
+        con.rollback()
+        raise
+    return LoadedFile(str(path), sha, counts.routes, counts.steps, counts.episodes, counts.rows, counts.seconds)
+
+
+@dataclass(frozen=True)
+class _StageJob:
+    path: str
+    sha: str
+    stage: str
+    batch_rows: int
+
+
+@dataclass(frozen=True)
+class _StageFailure:
+    """A worker's failure as plain data (the error classes do not pickle)."""
+
+    path: str
+    where: str
+    problem: str
+
+
+def _stage(job: _StageJob) -> _Counts | _StageFailure:
+    """Worker: load one file into a fresh staging database of its own."""
+    con = duckdb.connect(job.stage, config={"threads": 1})
+    try:
+        _prepare(con, job.stage, views=False, enforce=False)
+        con.begin()
+        counts = _load_file(con, Path(job.path), job.sha, job.batch_rows)
+        con.commit()
+        return counts
+    except (TraceError, LoadError) as err:
+        return _StageFailure(err.path, err.where, err.problem)
+    except OSError as err:
+        return _StageFailure(job.path, "file", f"unreadable: {err.strerror or err}")
+    finally:
+        con.close()
+
+
+def _merge(con: duckdb.DuckDBPyConnection, job: _StageJob, counts: _Counts,
+           committed: tuple[LoadedFile, ...]) -> LoadedFile:  # fmt: skip
+    """Copy one staged file into `con` in one transaction."""
+    con.execute(f"ATTACH {_sql_string(job.stage)} AS {_STAGE} (READ_ONLY)")
+    try:
+        con.begin()
+        try:
+            for table in TABLES:
+                con.execute(f"INSERT INTO {table.name} SELECT * FROM {_STAGE}.{table.name}")
+            con.commit()
+        except duckdb.Error as err:
+            con.rollback()
+            problem = f"rejected by the database: {_one_line(err)}"
+            raise LoadError(job.path, "copying the staged file", problem, committed) from err
+        except BaseException:
+            con.rollback()
+            raise
+    finally:
+        con.execute(f"DETACH {_STAGE}")
+        Path(job.stage).unlink(missing_ok=True)
+    return LoadedFile(job.path, job.sha, counts.routes, counts.steps, counts.episodes, counts.rows, counts.seconds)
+
+
+def _load_parallel(con: duckdb.DuckDBPyConnection, todo: list[tuple[Path, str]], jobs: int, batch_rows: int,
+                   bar: tqdm[Any], loaded: list[LoadedFile], stage_dir: str | None) -> None:  # fmt: skip
+    with tempfile.TemporaryDirectory(prefix="town-db-stage-", dir=stage_dir) as folder:
+        work = [
+            _StageJob(str(p), sha, os.path.join(folder, f"{i}.duckdb"), batch_rows) for i, (p, sha) in enumerate(todo)
+        ]
+        # The pool's exit terminates the workers, so a failure stops the files still staging.
+        with get_context("spawn").Pool(min(jobs, len(work))) as pool:
+            for job, result in zip(work, pool.imap(_stage, work), strict=True):
+                if isinstance(result, _StageFailure):
+                    raise LoadError(result.path, result.where, result.problem, tuple(loaded))
+                loaded.append(_merge(con, job, result, tuple(loaded)))
+                bar.update(result.routes)
+
+
+def _build_into(con: duckdb.DuckDBPyConnection, where: str, paths: Source, *, progress: bool, jobs: int,
+                batch_rows: int, stage_dir: str | None) -> BuildResult:  # fmt: skip
+    from verifier.cli import trace_files
+
+    if jobs < 1:
+        raise UsageError(f"jobs must be at least 1, got {jobs}")
+    started = time.perf_counter()
+    files = trace_files([os.fspath(p) for p in _as_list(paths)])
+    _prepare(con, where)
+    known: dict[str, str] = dict(con.execute("SELECT file_sha256, path FROM runs").fetchall())
+    todo: list[tuple[Path, str]] = []
+    skipped: list[SkippedFile] = []
+    for path in files:
+        sha = _hash(path)
+        if sha in known:
+            skipped.append(SkippedFile(str(path), sha, known[sha]))
+        else:
+            known[sha] = str(path.resolve())
+            todo.append((path, sha))
+    loaded: list[LoadedFile] = []
+    with tqdm(desc="loading traces", unit=" routes", disable=None if progress else True, file=sys.stderr) as bar:
+        if jobs == 1 or len(todo) < 2:
+            for path, sha in todo:
+                loaded.append(_load_direct(con, path, sha, batch_rows, bar.update, tuple(loaded)))
+        else:
+            _load_parallel(con, todo, jobs, batch_rows, bar, loaded, stage_dir)
+    return BuildResult(where, tuple(loaded), tuple(skipped), time.perf_counter() - started)
+
+
+def _as_list(source: Source) -> list[StrPath]:
+    if isinstance(source, str | os.PathLike):
+        return [source]
+    return list(source)
+
+
+def build(paths: Source, out: Path, *, progress: bool = True, jobs: int = 1,
+          batch_rows: int = BATCH_ROWS) -> BuildResult:  # fmt: skip
+    """Load trace files (and folders, searched recursively for *.mcap) into the database file `out`.
+
+    Creates `out` if needed. A file whose SHA-256 is already in `runs` is skipped (`result.skipped`).
+    Each file is loaded in one transaction: on a malformed or truncated file the build stops with
+    `LoadError` (a `DataError`) naming it and where it broke; nothing of that file is kept, and the
+    files loaded before it (in this build or earlier) stay committed. `jobs > 1` loads files in
+    parallel worker processes (committed in the given order all the same). Progress goes to stderr
+    when `progress` and stderr is a terminal. Raises `UsageError` for a missing path or no traces.
+    """
+    out = Path(out)
+    con = _connect(str(out))
+    try:
+        result = _build_into(con, str(out), paths, progress=progress, jobs=jobs, batch_rows=batch_rows,
+                             stage_dir=str(out.resolve().parent))  # fmt: skip
+        # Fold the write-ahead log into the file, so that its size is the database's.
+        con.execute("CHECKPOINT")
+    finally:
+        con.close()
+    return result
+
+
+# ---------------------------------------------------------------------------------------------
+# Reading
+# ---------------------------------------------------------------------------------------------
+
+
+@contextmanager
+def connect(source: Source, *, progress: bool = False, jobs: int = 1) -> Iterator[duckdb.DuckDBPyConnection]:
+    """A connection to `source`: one audit database (opened read-only), or trace files and folders
+    (loaded into a fresh in-memory database, with the errors of `build`)."""
+    items = _as_list(source)
+    named_db = [p for p in items if is_database(p) or (Path(p).suffix == ".duckdb" and Path(p).is_file())]
+    if named_db:
+        if len(items) > 1:
+            raise UsageError("give one .duckdb database, or trace files and folders, not both")
+        db = os.fspath(named_db[0])
+        if not is_database(db):
+            raise AuditDatabaseError(db, "not a DuckDB database")
+        con = _connect(db, read_only=True)
+    else:
+        con = duckdb.connect(":memory:")
+        try:
+            _build_into(con, ":memory:", items, progress=progress, jobs=jobs, batch_rows=BATCH_ROWS, stage_dir=None)
+        except BaseException:
+            con.close()
+            raise
+    try:
+        yield con
+    finally:
+        con.close()
+
+
+def run_query(con: duckdb.DuckDBPyConnection, sql: str) -> tuple[list[str], list[Row]]:
+    """Run `sql` on `con`: (column names, rows); a query DuckDB refuses raises `SqlError` (one line)."""
+    try:
+        cursor = con.execute(sql)
+        if cursor.description is None:
+            return [], []
+        return [d[0] for d in cursor.description], cursor.fetchall()
+    except duckdb.Error as err:
+        raise SqlError(_one_line(err)) from err
+
+
+def describe_connection(con: duckdb.DuckDBPyConnection) -> list[tuple[str, list[tuple[str, str]]]]:
+    """Every table and view of `con` with its (column, type) pairs: the audit tables and views first."""
+    found: dict[str, list[tuple[str, str]]] = {}
+    for name, column, kind in con.execute(
+        "SELECT table_name, column_name, data_type FROM information_schema.columns"
+        " WHERE table_catalog = current_database() AND table_schema = 'main' ORDER BY table_name, ordinal_position"
+    ).fetchall():
+        found.setdefault(name, []).append((column, kind))
+    ours = [t.name for t in TABLES] + list(VIEWS)
+    names = [n for n in ours if n in found] + sorted(set(found) - set(ours))
+    return [(n, found[n]) for n in names]
+
+
+def query(source: Source, sql: str) -> tuple[list[str], list[Row]]:
+    """Run `sql` against one `.duckdb` audit database or trace files/folders (loaded in memory)."""
+    with connect(source) as con:
+        return run_query(con, sql)
+
+
+def describe(source: Source) -> list[tuple[str, list[tuple[str, str]]]]:
+    """The tables and views of `source` (as for `query`) with their (column, type) pairs."""
+    with connect(source) as con:
+        return describe_connection(con)
+
+
+def export_parquet(db: Path, out_dir: Path) -> list[Path]:
+    """Write every table of the audit database `db` to `out_dir/<table>.parquet` (zstd); returns the files."""
+    db = Path(db)
+    if not is_database(db):
+        raise AuditDatabaseError(str(db), "not a DuckDB database")
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    written = []
+    con = _connect(str(db), read_only=True)
+    try:
+        for table in TABLES:
+            target = out_dir / f"{table.name}.parquet"
+            con.execute(f"COPY {table.name} TO {_sql_string(str(target))} (FORMAT parquet, COMPRESSION zstd)")
+            written.append(target)
+    except duckdb.Error as err:
+        raise AuditDatabaseError(str(db), f"cannot export: {_one_line(err)}") from err
+    finally:
+        con.close()
+    return written
+
+
+__all__ = [
+    "BATCH_ROWS",
+    "TABLES",
+    "VIEWS",
+    "AuditDatabaseError",
+    "BuildResult",
+    "LoadError",
+    "LoadedFile",
+    "SkippedFile",
+    "SqlError",
+    "Table",
+    "build",
+    "connect",
+    "describe",
+    "describe_connection",
+    "export_parquet",
+    "is_database",
+    "query",
+    "run_query",
+]
