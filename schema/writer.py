@@ -1,0 +1,191 @@
+"""Writing `town` trace files: MCAP, one compact JSON message per record.
+
+`TraceWriter` stamps `seq` (header 0, then consecutive) and flushes a complete zstd chunk every
+`flush_every` records, so a process killed even by SIGKILL leaves a file whose flushed records
+all read back; such a file lacks the `TraceEnd` and the MCAP footer. A flush reaches the
+operating system, not the disk: it survives a killed process, not a power cut.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from types import TracebackType
+from typing import Any, TypeAlias, TypeVar, cast
+
+from mcap.writer import LIBRARY_IDENTIFIER, CompressionType, Writer
+
+from schema.constants import (
+    KIND_EPISODE,
+    KIND_ROUTE,
+    KIND_STEP,
+    MCAP_PROFILE,
+    MESSAGE_ENCODING,
+    SCHEMA_ENCODING,
+    TOPIC_BY_KIND,
+)
+from schema.export import record_json_schema, schema_name
+from schema.records import Episode, Route, RunHeader, Step, TraceEnd
+
+Record: TypeAlias = RunHeader | Route | Step | Episode | TraceEnd
+BodyRecord = TypeVar("BodyRecord", bound=Route | Step | Episode)
+StrPath: TypeAlias = str | os.PathLike[str]
+
+
+def _json_bytes(value: Any) -> bytes:
+    return json.dumps(value, ensure_ascii=False, separators=(",", ":"), allow_nan=False).encode("utf-8")
+
+
+class TraceWriter:
+    """Writes one trace file: the header at construction, records by `write`, `TraceEnd` at `close`.
+
+    As a context manager it closes the trace on a normal exit; on an exception it calls `abort`,
+    so that a run that failed can never pass for a complete one.
+    """
+
+    def __init__(self, path: StrPath, header: RunHeader, *, flush_every: int = 1) -> None:
+        if flush_every < 1:
+            raise ValueError(f"flush_every must be >= 1, got {flush_every}")
+        self._path = os.fspath(path)
+        self._flush_every = flush_every
+        self._counts = {KIND_ROUTE: 0, KIND_STEP: 0, KIND_EPISODE: 0}
+        self._next_seq = 0
+        self._unflushed = 0
+        self._closed = False
+        # Open for the writer's lifetime, not a block: closed by close() or abort().
+        self._file = open(self._path, "wb")  # noqa: SIM115
+        try:
+            # The data-section CRC also covers chunk headers and indexes, which chunk CRCs do not.
+            self._mcap = Writer(self._file, compression=CompressionType.ZSTD, enable_data_crcs=True)
+            library = f"town {header.software_version} ({LIBRARY_IDENTIFIER})"
+            self._mcap.start(profile=MCAP_PROFILE, library=library)
+            self._channels: dict[str, int] = {}
+            for kind, topic in TOPIC_BY_KIND.items():
+                schema_data = _json_bytes(record_json_schema(kind))
+                schema_id = self._mcap.register_schema(schema_name(kind), SCHEMA_ENCODING, schema_data)
+                self._channels[kind] = self._mcap.register_channel(topic, MESSAGE_ENCODING, schema_id)
+            self._emit(header)
+            self.flush()
+        except BaseException:
+            self._file.close()
+            raise
+
+    @property
+    def path(self) -> str:
+        """The file being written."""
+        return self._path
+
+    @property
+    def closed(self) -> bool:
+        """True after `close` or `abort`."""
+        return self._closed
+
+    @property
+    def records_written(self) -> int:
+        """Records written so far, the header included: the `seq` the next record gets."""
+        return self._next_seq
+
+    @property
+    def routes_written(self) -> int:
+        """`Route` records written so far."""
+        return self._counts[KIND_ROUTE]
+
+    @property
+    def steps_written(self) -> int:
+        """`Step` records written so far."""
+        return self._counts[KIND_STEP]
+
+    @property
+    def episodes_written(self) -> int:
+        """`Episode` records written so far."""
+        return self._counts[KIND_EPISODE]
+
+    def write(self, record: BodyRecord) -> BodyRecord:
+        """Append `record` with the next `seq`; returns the stamped copy that was written.
+
+        Raises TypeError for a `RunHeader` or `TraceEnd` (the writer writes those itself),
+        ValueError when closed or when the record holds NaN or an infinity (not JSON).
+        """
+        if not isinstance(record, Route | Step | Episode):
+            raise TypeError(
+                f"TraceWriter.write takes Route, Step or Episode, not {type(record).__name__};"
+                " the writer writes the run header and the trace end itself"
+            )
+        self._require_open()
+        # model_copy keeps the class; mypy resolves its Self on the TypeVar's bound, hence the cast.
+        stamped = cast(BodyRecord, record.model_copy(update={"seq": self._next_seq}))
+        self._emit(stamped)
+        self._counts[stamped.kind] += 1
+        self._unflushed += 1
+        if self._unflushed >= self._flush_every:
+            self.flush()
+        return stamped
+
+    def flush(self) -> None:
+        """End the current chunk and hand every record written so far to the operating system."""
+        self._require_open()
+        self._mcap.flush()  # type: ignore[no-untyped-call]
+        self._unflushed = 0
+
+    def close(self) -> TraceEnd | None:
+        """Write the `TraceEnd` with the per-kind counts and the MCAP footer; returns the TraceEnd.
+
+        Idempotent: closing a closed (or aborted) writer does nothing and returns None.
+        """
+        if self._closed:
+            return None
+        counts = self._counts
+        routes, steps, episodes = counts[KIND_ROUTE], counts[KIND_STEP], counts[KIND_EPISODE]
+        end = TraceEnd(seq=self._next_seq, routes=routes, steps=steps, episodes=episodes)
+        try:
+            self._emit(end)
+            self._mcap.finish()  # type: ignore[no-untyped-call]
+        finally:
+            self._closed = True
+            self._file.close()
+        return end
+
+    def abort(self) -> None:
+        """Flush what was written and close the file without `TraceEnd` or MCAP footer.
+
+        The file then reads as truncated: every record written before is yielded, then
+        `TraceTruncatedError`. Idempotent.
+        """
+        if self._closed:
+            return
+        try:
+            self._mcap.flush()  # type: ignore[no-untyped-call]
+        finally:
+            self._closed = True
+            self._file.close()
+
+    def __enter__(self) -> TraceWriter:
+        return self
+
+    def __exit__(
+        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
+    ) -> None:
+        if exc_type is None:
+            self.close()
+        else:
+            self.abort()
+
+    def _require_open(self) -> None:
+        if self._closed:
+            raise ValueError(f"{self._path}: the trace writer is closed")
+
+    def _emit(self, record: Record) -> None:
+        try:
+            data = _json_bytes(record.model_dump(mode="json"))
+        except ValueError as exc:
+            raise ValueError(f"{self._path}: cannot write {record.kind} seq {self._next_seq}: {exc}") from exc
+        now = time.time_ns()
+        channel = self._channels[record.kind]
+        self._mcap.add_message(channel, log_time=now, data=data, publish_time=now, sequence=self._next_seq)
+        self._next_seq += 1
+
+
+# ---------------------------------------------------------------------------------------------
+# Reading
+# ---------------------------------------------------------------------------------------------
