@@ -1,0 +1,110 @@
+"""The layout of the audit database: its tables (typed columns and keys) and its views.
+
+Kept apart from the loader (`verifier.db`) so that the layout reads as one page.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+_KEY = (("file_sha256", "VARCHAR"), ("run_id", "VARCHAR"))
+_ROUTE_KEY = (*_KEY, ("route_id", "VARCHAR"), ("seq", "BIGINT"))
+_EPISODE_KEY = (*_KEY, ("episode_id", "VARCHAR"))
+
+
+class Table(NamedTuple):
+    """One table of the audit database: its columns (name, DuckDB type) and its key."""
+
+    name: str
+    columns: tuple[tuple[str, str], ...]
+    key: tuple[str, ...]
+    # Whether the key is enforced (an index costs load time; the route and step keys are unique by
+    # construction of `seq`, which the verifier checks).
+    enforced: bool = False
+
+
+RUNS = Table("runs", (
+    ("file_sha256", "VARCHAR"), ("path", "VARCHAR"), ("run_id", "VARCHAR"), ("shard", "INTEGER"),
+    ("schema_version", "VARCHAR"), ("software_version", "VARCHAR"), ("method", "VARCHAR"), ("profile", "VARCHAR"),
+    ("renderer", "VARCHAR"), ("top_k", "INTEGER"), ("max_checks", "INTEGER"),
+    ("alpha_clip", "DOUBLE"), ("alpha_obj", "DOUBLE"), ("alpha_tgt", "DOUBLE"), ("alpha_ctx", "DOUBLE"),
+    ("lambda_obj", "DOUBLE"), ("lambda_tgt", "DOUBLE"), ("eta", "DOUBLE"),
+    ("encoder_id", "VARCHAR"), ("encoder_weights_sha256", "VARCHAR"), ("encoder_dim", "INTEGER"),
+    ("memory_sha256", "VARCHAR"), ("memory_entries", "INTEGER"), ("memory_source", "VARCHAR"),
+    ("admission_gate", "VARCHAR"), ("manifest_name", "VARCHAR"), ("manifest_sha256", "VARCHAR"),
+    ("policy_id", "VARCHAR"), ("policy_sha256", "VARCHAR"), ("mujoco_version", "VARCHAR"),
+    ("created_unix_ns", "BIGINT"), ("routes", "BIGINT"), ("steps", "BIGINT"), ("episodes", "BIGINT"),
+), ("file_sha256",), enforced=True)  # fmt: skip
+ROUTES = Table("routes", (
+    *_ROUTE_KEY, ("input_id", "VARCHAR"), ("label", "VARCHAR"), ("method", "VARCHAR"), ("instruction", "VARCHAR"),
+    ("base_prompt", "VARCHAR"), ("base_prompt_sha256", "VARCHAR"),
+    ("resolved_instruction", "VARCHAR"), ("resolved_instruction_sha256", "VARCHAR"),
+    ("resolved_prompt", "VARCHAR"), ("resolved_prompt_sha256", "VARCHAR"),
+    ("state", "VARCHAR"), ("admitted", "BOOLEAN"), ("authorized_rank", "INTEGER"), ("authorized_entry_id", "VARCHAR"),
+    ("appended_text", "VARCHAR"), ("capsule_text", "VARCHAR"), ("capsule_fields_from", "VARCHAR"),
+    ("task_obj", "VARCHAR"), ("task_rel", "VARCHAR"), ("task_tgt", "VARCHAR"), ("task_template", "VARCHAR"),
+    ("task_issues", "VARCHAR[]"), ("resolved_obj", "VARCHAR"), ("resolved_rel", "VARCHAR"), ("resolved_tgt", "VARCHAR"),
+    ("signature_preserved", "BOOLEAN"), ("n_candidates", "INTEGER"),
+    ("retrievals", "INTEGER"), ("scores", "INTEGER"), ("checks", "INTEGER"), ("renders", "INTEGER"),
+    ("resolutions", "INTEGER"), ("parse_ns", "BIGINT"), ("encode_ns", "BIGINT"), ("retrieve_ns", "BIGINT"),
+    ("score_ns", "BIGINT"), ("check_ns", "BIGINT"), ("render_ns", "BIGINT"),
+), tuple(c for c, _ in _ROUTE_KEY))  # fmt: skip
+CANDIDATES = Table("candidates", (
+    *_ROUTE_KEY, ("clip_rank", "INTEGER"), ("order_rank", "INTEGER"), ("entry_id", "VARCHAR"),
+    ("similarity", "DOUBLE"), ("ctx_object", "VARCHAR"), ("ctx_relation", "VARCHAR"), ("ctx_target", "VARCHAR"),
+    ("y_obj", "VARCHAR"), ("y_tgt", "VARCHAR"), ("m_obj", "DOUBLE"), ("m_tgt", "DOUBLE"), ("m_ctx", "DOUBLE"),
+    ("r_obj", "TINYINT"), ("r_tgt", "TINYINT"), ("score", "DOUBLE"),
+), (*(c for c, _ in _ROUTE_KEY), "clip_rank"))  # fmt: skip
+CHECKS = Table("checks", (
+    *_ROUTE_KEY, ("rank", "INTEGER"), ("entry_id", "VARCHAR"), ("eligible", "BOOLEAN"), ("reasons", "VARCHAR[]"),
+), (*(c for c, _ in _ROUTE_KEY), "rank"))  # fmt: skip
+EPISODES = Table("episodes", (
+    *_EPISODE_KEY, ("seq", "BIGINT"), ("route_id", "VARCHAR"), ("backend", "VARCHAR"), ("suite", "VARCHAR"),
+    ("task", "VARCHAR"), ("axis", "VARCHAR"), ("cell", "VARCHAR"), ("seed", "BIGINT"),
+    ("initial_state_sha256", "VARCHAR"), ("steps", "BIGINT"), ("success", "BOOLEAN"),
+), tuple(c for c, _ in _EPISODE_KEY))  # fmt: skip
+STEPS = Table("steps", (
+    *_EPISODE_KEY, ("t", "BIGINT"), ("seq", "BIGINT"), ("route_id", "VARCHAR"), ("prompt_sha256", "VARCHAR"),
+    ("state_sha256", "VARCHAR"), ("generator", "VARCHAR"), ("generator_sha256", "VARCHAR"), ("action", "DOUBLE[]"),
+), (*(c for c, _ in _EPISODE_KEY), "t"))  # fmt: skip
+LOADED_FILES = Table("loaded_files", (
+    ("file_sha256", "VARCHAR"), ("path", "VARCHAR"), ("bytes", "BIGINT"), ("records", "BIGINT"),
+    ("loaded_unix_ns", "BIGINT"), ("load_seconds", "DOUBLE"),
+), ("file_sha256",), enforced=True)  # fmt: skip
+TABLES = (RUNS, ROUTES, CANDIDATES, CHECKS, EPISODES, STEPS, LOADED_FILES)
+# Tables whose rows come from a file's records, in the order a staged file is copied.
+_BODY_TABLES = (ROUTES, CANDIDATES, CHECKS, EPISODES, STEPS)
+
+# Exact-Base restorations compare the logged hashes (the verifier's I1 also recomputes P(l)).
+VIEWS = {
+    "route_audit": """
+SELECT r.method, u.profile, r.state, count(DISTINCT r.file_sha256) AS files, count(*) AS routes,
+  count(*) FILTER (WHERE r.state <> 'authorized' AND r.resolved_prompt_sha256 = r.base_prompt_sha256)
+    AS exact_base_restorations,
+  count(*) FILTER (WHERE r.state <> 'authorized' AND r.resolved_prompt_sha256 <> r.base_prompt_sha256)
+    AS base_mismatches,
+  count(*) FILTER (WHERE r.state = 'authorized' AND r.signature_preserved) AS authorized_signature_kept,
+  count(*) FILTER (WHERE r.state = 'authorized' AND NOT r.signature_preserved) AS authorized_signature_changed
+FROM routes r JOIN runs u USING (file_sha256)
+GROUP BY r.method, u.profile, r.state
+ORDER BY r.method, u.profile, r.state""",
+    "sr_by_cell": """
+SELECT u.method, u.profile, e.suite, e.axis, e.cell, count(*) AS episodes, count(e.success) AS judged,
+  count(*) FILTER (WHERE e.success) AS successes,
+  count(*) FILTER (WHERE e.success) / nullif(count(e.success), 0) AS success_rate
+FROM episodes e JOIN runs u USING (file_sha256)
+GROUP BY u.method, u.profile, e.suite, e.axis, e.cell
+ORDER BY u.method, u.profile, e.suite, e.axis, e.cell""",
+    # Arms are (method, profile); each unordered pair of arms appears once, lower arm first.
+    "paired_outcomes": """
+WITH arm AS (
+  SELECT e.*, u.method, u.profile FROM episodes e JOIN runs u USING (file_sha256)
+  WHERE e.initial_state_sha256 IS NOT NULL)
+SELECT a.method AS method_a, a.profile AS profile_a, b.method AS method_b, b.profile AS profile_b,
+  a.suite, a.task, a.axis, a.cell, a.initial_state_sha256, a.episode_id AS episode_a, b.episode_id AS episode_b,
+  a.success AS success_a, b.success AS success_b
+FROM arm a JOIN arm b ON a.initial_state_sha256 = b.initial_state_sha256
+  AND a.suite IS NOT DISTINCT FROM b.suite AND a.task IS NOT DISTINCT FROM b.task
+  AND a.axis IS NOT DISTINCT FROM b.axis AND a.cell IS NOT DISTINCT FROM b.cell
+  AND (a.method < b.method OR (a.method = b.method AND a.profile < b.profile))""",
+}
