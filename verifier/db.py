@@ -3,10 +3,11 @@
     result = build(["traces/"], Path("audit.duckdb"))       # incremental: known files are skipped
     columns, rows = query(Path("audit.duckdb"), "SELECT * FROM route_audit")
 
-Tables (`TABLES`, defined in `verifier.db_schema`): `runs` (one row per trace file, keyed by the SHA-256 of its bytes), `routes`,
-`candidates`, `checks` (keyed by the route key file_sha256, run_id, route_id, seq), `episodes` and
-`steps` (keyed by file_sha256, run_id, episode_id), and `loaded_files` (when and how fast each file
-was loaded). Views (`VIEWS`): `route_audit`, `sr_by_cell`, `paired_outcomes`.
+Tables (`TABLES`, laid out in `verifier.db_schema`): `runs` (one row per trace file, keyed by
+the SHA-256 of its bytes), `routes`, `candidates`, `checks` (keyed by the route key file_sha256,
+run_id, route_id, seq), `episodes` and `steps` (keyed by file_sha256, run_id, episode_id), and
+`loaded_files` (when and how fast each file was loaded). Views (`VIEWS`): `route_audit`,
+`sr_by_cell`, `paired_outcomes`.
 
 Loading streams each file with `schema.io.iter_trace` (so every row comes from a validated record),
 gathers rows in batches of about `BATCH_ROWS` and hands each batch to DuckDB's appender, which
