@@ -56,6 +56,13 @@ def build_parser() -> argparse.ArgumentParser:
     add_db_arguments(sub.add_parser("db", help="build the DuckDB audit database from traces, or export it as Parquet"))
     add_sql_arguments(sub.add_parser("sql", help="SQL over traces or an audit database; no query: list the tables"))
 
+    trace = sub.add_parser("trace", help="trace file tools")
+    trace_sub = trace.add_subparsers(dest="trace_command", required=True, parser_class=Parser)
+    recover = trace_sub.add_parser("recover", help="rewrite a truncated trace into a complete one")
+    recover.add_argument("file", help="the damaged trace (only read)")
+    recover.add_argument("--out", help="where to write the recovered trace (default: FILE.recovered.mcap)")
+    recover.add_argument("--force", action="store_true", help="overwrite --out if it exists")
+
     report = sub.add_parser("report", help="Markdown + HTML audit report with the paper's tables, tests and plots")
     report.add_argument("paths", nargs="+", help="trace files or folders, or one .duckdb audit database")
     report.add_argument("--out", required=True, help="folder for report.md, report.html and the PNG plots")
@@ -133,6 +140,22 @@ def cmd_report(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def cmd_trace(args: argparse.Namespace) -> int:
+    from schema.recover import recover_trace
+
+    src = Path(args.file)
+    if not src.is_file():
+        raise UsageError(f"{src}: no such file")
+    out = Path(args.out) if args.out else src.with_suffix(".recovered.mcap")
+    result = recover_trace(src, out, force=args.force)
+    kept = f"{result.routes} routes, {result.steps} steps, {result.episodes} episodes"
+    if result.damage is None:
+        print(f"{src} is complete ({kept}); nothing to recover")
+    else:
+        print(f"recovered {kept} -> {result.out}\n  dropped after: {result.damage}")
+    return EXIT_OK
+
+
 def cmd_db(args: argparse.Namespace) -> int:
     from verifier.db_cli import run_db
 
@@ -152,6 +175,7 @@ COMMANDS = {
     "sql": cmd_sql,
     "stats": cmd_stats,
     "report": cmd_report,
+    "trace": cmd_trace,
     "demo": cmd_demo,
 }
 
