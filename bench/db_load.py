@@ -26,7 +26,6 @@ writes the figures as JSON; progress goes to stderr.
 from __future__ import annotations
 
 import argparse
-import hashlib
 import json
 import os
 import platform
@@ -40,6 +39,8 @@ import time
 from importlib.metadata import version
 from pathlib import Path
 from typing import Any
+
+from common import sources_digest
 
 # No project imports at module level: the parent stays small, and `--jobs 2` builds spawn pool
 # workers that re-import this module as __mp_main__.
@@ -122,14 +123,9 @@ def worker(spec: dict[str, Any]) -> dict[str, Any]:
 
 def cache_key(args: argparse.Namespace) -> dict[str, Any]:
     """What the cached files depend on; a mismatch regenerates them."""
-    digest = hashlib.sha256()
-    for folder in SOURCES:
-        for file in sorted((ROOT / folder).rglob("*")):
-            if file.is_file() and file.suffix in (".py", ".json", ".jsonl") and "__pycache__" not in file.parts:
-                digest.update(file.relative_to(ROOT).as_posix().encode("utf-8") + b"\0" + file.read_bytes())
     return {"generator": GENERATOR_VERSION, "routes": args.routes, "shards": args.shards,
             "states_per_cell": args.states_per_cell, "steps": args.steps, "flush_every": FLUSH_EVERY,
-            "town": version("town"), "sources_sha256": digest.hexdigest()}  # fmt: skip
+            "town": version("town"), "sources_sha256": sources_digest(SOURCES)}  # fmt: skip
 
 
 def plan(args: argparse.Namespace) -> list[dict[str, Any]]:

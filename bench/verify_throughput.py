@@ -26,7 +26,6 @@ and writes the figures as JSON; progress goes to stderr.
 from __future__ import annotations
 
 import argparse
-import hashlib
 import json
 import os
 import platform
@@ -40,6 +39,8 @@ from collections.abc import Sequence
 from importlib.metadata import version
 from pathlib import Path
 from typing import Any
+
+from common import sources_digest
 
 # No project imports at module level: the measuring parent must stay small (a child's ru_maxrss
 # starts at its parent's peak RSS when it is forked, exec or not), and `--jobs 2` spawns pool
@@ -232,11 +233,6 @@ def measure(spec: dict[str, Any]) -> dict[str, Any]:
 
 def cache_key(args: argparse.Namespace) -> dict[str, Any]:
     """What the cached files depend on; a mismatch regenerates them."""
-    digest = hashlib.sha256()
-    for folder in SOURCES:
-        for file in sorted((ROOT / folder).rglob("*")):
-            if file.is_file() and file.suffix in (".py", ".json", ".jsonl") and "__pycache__" not in file.parts:
-                digest.update(file.relative_to(ROOT).as_posix().encode("utf-8") + b"\0" + file.read_bytes())
     return {
         "generator": GENERATOR_VERSION,
         "routes": args.routes,
@@ -245,7 +241,7 @@ def cache_key(args: argparse.Namespace) -> dict[str, Any]:
         "memory_sizes": memory_sizes(args.routes),
         "flush_every": FLUSH_EVERY,
         "town": version("town"),
-        "sources_sha256": digest.hexdigest(),
+        "sources_sha256": sources_digest(SOURCES),
     }
 
 
