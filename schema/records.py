@@ -22,7 +22,20 @@ from schema.constants import KIND_END, KIND_EPISODE, KIND_ROUTE, KIND_RUN, KIND_
 Sha256 = Annotated[str, Field(pattern=r"^[0-9a-f]{64}$")]
 RouteState = Literal["bypass", "rejected", "authorized"]
 Profile = Literal["paper", "strict"]
-MethodName = Literal["base", "raw_append", "capsule_top1", "reranked", "town"]
+MethodName = Literal[
+    "base",
+    "raw_append",
+    "capsule_top1",
+    "reranked",
+    "town",
+    # The paper's prompt-form controls (its Table 2): canonical capsules naming a wrong object or a
+    # wrong target, and a length-matched meaningless append.
+    "capsule_wrong_object",
+    "capsule_wrong_target",
+    "append_meaningless",
+]
+# Scalar values of the free-form maps (backend configuration, perturbation parameters).
+Scalar = str | int | float | bool
 
 
 class _Record(BaseModel):
@@ -241,8 +254,9 @@ class Capsule(_Record):
     """Target field of the capsule."""
     text: str
     """The rendered capsule instruction."""
-    fields_from: Literal["context", "task"]
-    """"context" (paper: fields from the accepted entry) or "task" (strict: from the task's own parse)."""
+    fields_from: Literal["context", "task", "control"]
+    """"context" (paper: fields from the accepted entry), "task" (strict: from the task's own parse) or
+    "control" (a prompt-form control: the task's parse with its object or target taken from the entry)."""
     signature: Signature
     """sig of the capsule text."""
 
@@ -363,7 +377,10 @@ class Step(_Record):
     action: tuple[float, ...]
     """The action executed."""
     state_sha256: Sha256
-    """SHA-256 of the observed state the action was computed from."""
+    """SHA-256 of the backend state the action was computed from (for MuJoCo: the float64 bytes of
+    `mj_getState(mjSTATE_INTEGRATION)`)."""
+    proprio: tuple[float, ...] = ()
+    """The proprioceptive reading the policy saw at this step (empty when not logged)."""
     generator: str
     """policy_id of the generator of this action."""
     generator_sha256: Sha256
@@ -395,6 +412,12 @@ class Episode(_Record):
     """Seed of the episode's initial state, if any."""
     initial_state_sha256: Sha256 | None = None
     """SHA-256 of the initial state, if the backend exposes it."""
+    model_sha256: Sha256 | None = None
+    """SHA-256 of the backend's model (for MuJoCo: the MJCF text), if it has one."""
+    backend_config: dict[str, Scalar] = {}
+    """What, besides task, axis and seed, the backend needs to rebuild the episode (image size, rates)."""
+    perturbation: dict[str, Scalar] = {}
+    """What the episode's perturbation changed, and by how much (informative; derived from the seed)."""
     steps: int = Field(ge=0)
     """Number of control steps executed."""
     success: bool | None = None

@@ -10,7 +10,16 @@ from town_core.admission import GATES
 from town_core.render import DEFAULT_RENDERER, RENDERERS
 
 PROFILES = ("strict", "paper")
-METHODS = ("town", "base", "raw_append", "capsule_top1", "reranked")
+METHODS = (
+    "town",
+    "base",
+    "raw_append",
+    "capsule_top1",
+    "reranked",
+    "capsule_wrong_object",
+    "capsule_wrong_target",
+    "append_meaningless",
+)
 # Methods that compute the compatibility score and inspect in reranked order.
 RERANKING_METHODS = frozenset({"town", "reranked"})
 

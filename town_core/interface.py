@@ -38,6 +38,7 @@ from schema.records import (
 from town_core.admission import build_admission
 from town_core.cascade import check_reasons, run_cascade
 from town_core.config import RERANKING_METHODS, TownConfig
+from town_core.controls import CONTROL_METHODS, control_fields, meaningless_text, wrong_field
 from town_core.encoders import CachedEncoder, TextEncoder, build_encoder
 from town_core.index import MemoryIndex
 from town_core.memory import Memory, load_memory
@@ -89,8 +90,13 @@ class TownInterface:
         memory: Memory | None = None,
         encoder: TextEncoder | None = None,
         run_id: str | None = None,
+        route_prefix: str | None = None,
     ) -> None:
-        """Load memory, encoder and index for `config`; `memory`/`encoder` override what it names."""
+        """Load memory, encoder and index for `config`; `memory`/`encoder` override what it names.
+
+        Route ids are `<route_prefix>-<n>` (default prefix: the run id); shards of one run give each
+        interface its own prefix so that route ids stay unique across the run.
+        """
         self.config = config or TownConfig()
         self._render = prompt_renderer(self.config.renderer)
         self.admission = build_admission(self.config.admission, self.config.manifest)
@@ -106,6 +112,7 @@ class TownInterface:
             ids = [e.id for e in self.memory.entries]
             self._index = MemoryIndex(ids, np.asarray(vectors, dtype=np.float32), self.encoder.info)
         self.run_id = run_id or uuid.uuid4().hex[:16]
+        self.route_prefix = route_prefix or self.run_id
         self._routes = 0
         self.header = RunHeader(
             schema_version=SCHEMA_VERSION,
@@ -158,9 +165,15 @@ class TownInterface:
             own = self._task_capsule(task_sig) if self._strict_town else None
             checks, chosen = self._decide(task, task_sig, candidates, order, own.signature if own else None)
             laps["check_ns"] = clock.lap()
-            if chosen is not None and self.config.method == "raw_append":
+            method = self.config.method
+            if chosen is not None and method in ("raw_append", "append_meaningless"):
                 # An empty plan appends nothing: the route is rejected and runs Base.
-                appended = self.memory.by_id(order[chosen - 1]).raw_plan or None
+                plan = self.memory.by_id(order[chosen - 1]).raw_plan
+                appended = (plan if method == "raw_append" else meaningless_text(len(plan), instruction)) or None
+            elif chosen is not None and method in CONTROL_METHODS:
+                found = wrong_field(task_sig, [self._contexts[e] for e in order], method)
+                assert found is not None and found[0] == chosen
+                capsule = _capsule(control_fields(task_sig, found[1], method), "control")
             elif chosen is not None:
                 # None when the context is unrenderable: u* = l (only comparison methods get here;
                 # town's checker rejects empty contexts first).
@@ -179,7 +192,7 @@ class TownInterface:
         hashes = sha256_text(base_prompt), sha256_text(resolved), sha256_text(prompt)
         laps["render_ns"] = clock.lap()
         route = Route(
-            route_id=f"{self.run_id}-{self._routes:06d}",
+            route_id=f"{self.route_prefix}-{self._routes:06d}",
             input_id=input_id,
             label=label,
             instruction=instruction,
@@ -269,9 +282,13 @@ class TownInterface:
         order: tuple[str, ...],
         capsule_sig: Signature | None,
     ) -> tuple[tuple[Check, ...], int | None]:
-        """`town`: the Top-2 fail-closed cascade. Comparison methods take rank 1 unchecked."""
+        """`town`: the Top-2 fail-closed cascade. Comparison methods take rank 1 unchecked; the
+        wrong-field controls take the first candidate whose object (or target) differs from the task's."""
         if not order:
             return (), None
+        if self.config.method in ("capsule_wrong_object", "capsule_wrong_target"):
+            found = wrong_field(task_sig, [self._contexts[e] for e in order], self.config.method)
+            return (), found[0] if found else None
         if self.config.method != "town":
             return (), 1
         by_id = {c.entry_id: c for c in candidates}
@@ -292,7 +309,7 @@ class TownInterface:
         return _capsule(self._contexts[entry_id], "context")
 
 
-def _capsule(fields: Signature, fields_from: Literal["task", "context"]) -> Capsule | None:
+def _capsule(fields: Signature, fields_from: Literal["task", "context", "control"]) -> Capsule | None:
     """RenderCapsule(fields), with the signature its text parses back to."""
     text = render_capsule(fields.obj, fields.rel, fields.tgt)
     if text is None:

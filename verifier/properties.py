@@ -19,6 +19,7 @@ from verifier import spec
 RouteCheck = Callable[[Route, RunHeader], list[str]]
 RERANKING = frozenset({"town", "reranked"})
 CAPSULE_METHODS = frozenset({"town", "capsule_top1", "reranked"})
+WRONG_FIELD_CONTROLS = frozenset({"capsule_wrong_object", "capsule_wrong_target"})
 
 
 @dataclass(frozen=True)
@@ -105,6 +106,17 @@ def _admits(header: RunHeader, label: str | None) -> bool | None:
 
 def _c1(route: Route, header: RunHeader) -> list[str]:
     checks, order, reasons = route.checks, route.order, []
+    if route.method in WRONG_FIELD_CONTROLS:
+        if checks:
+            reasons.append(f"method {route.method} has no checker but logs {len(checks)} checks")
+        contexts = [(c.y_obj, c.y_tgt) for c in route.candidates]
+        found = spec.wrong_field(route.task_signature.obj, route.task_signature.tgt, contexts, route.method)
+        if route.state == "authorized" and (found is None or route.authorized_rank != found[0]):
+            first = "no candidate" if found is None else f"rank {found[0]}"
+            reasons.append(f"{route.method} authorized rank {route.authorized_rank}; the first wrong field is {first}")
+        if route.state == "rejected" and found is not None and route.task_signature.obj and route.task_signature.tgt:
+            reasons.append(f"{route.method} rejected although rank {found[0]} offers a wrong field")
+        return reasons
     if route.method != "town":
         if checks:
             reasons.append(f"method {route.method} has no checker but logs {len(checks)} checks")
@@ -205,11 +217,15 @@ def _c3(route: Route, header: RunHeader) -> list[str]:
     reasons = []
     if route.resolved_prompt != spec.render_prompt(header.renderer, route.resolved_instruction):
         reasons.append(f"resolved_prompt is not P(resolved_instruction) under renderer {header.renderer}")
-    if route.method == "raw_append":
+    if route.method in ("raw_append", "append_meaningless"):
         if not route.appended_text or route.resolved_instruction != f"{route.instruction} {route.appended_text}":
-            reasons.append("raw_append: resolved_instruction is not the instruction, a space and the appended plan")
+            reasons.append(f"{route.method}: resolved_instruction is not the instruction, a space and its append")
+        elif route.method == "append_meaningless" and not spec.is_meaningless(route.appended_text):
+            reasons.append("append_meaningless: the appended text is not made of nonce words")
         return reasons
     cap = route.capsule
+    if route.method in WRONG_FIELD_CONTROLS:
+        return reasons + _control_capsule(route)
     if route.method not in CAPSULE_METHODS or cap is None:
         return reasons + [f"authorized {route.method} route without a capsule"]
     if cap.text != spec.capsule_text(cap.object, cap.relation, cap.target):
@@ -227,6 +243,24 @@ def _c3(route: Route, header: RunHeader) -> list[str]:
         reasons.append("capsule fields are not the accepted context's")
     if header.profile == "strict" and route.method == "town" and cap.fields_from != "task":
         reasons.append("strict: capsule fields must come from the task's own parse")
+    return reasons
+
+
+def _control_capsule(route: Route) -> list[str]:
+    """A wrong-field control: the task's own fields with exactly the object (or target) replaced."""
+    cap, task, reasons = route.capsule, route.task_signature, []
+    if cap is None:
+        return [f"authorized {route.method} route without a capsule"]
+    if cap.fields_from != "control":
+        reasons.append(f"{route.method}: capsule fields_from is {cap.fields_from!r}, expected 'control'")
+    if cap.text != spec.capsule_text(cap.object, cap.relation, cap.target) or route.resolved_instruction != cap.text:
+        reasons.append("capsule text or resolved_instruction does not match the template for its logged fields")
+    contexts = [(c.y_obj, c.y_tgt) for c in route.candidates]
+    found = spec.wrong_field(task.obj, task.tgt, contexts, route.method)
+    wrong = found[1] if found else "?"
+    expected = (wrong, task.rel, task.tgt) if route.method == "capsule_wrong_object" else (task.obj, task.rel, wrong)
+    if (cap.object, cap.relation, cap.target) != expected:
+        reasons.append(f"{route.method}: capsule fields {(cap.object, cap.relation, cap.target)} are not {expected}")
     return reasons
 
 

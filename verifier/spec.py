@@ -59,3 +59,34 @@ def score(k: Coefficients, s_clip: float, m_obj: float, m_tgt: float, m_ctx: flo
         -k.lambda_obj * r_obj, -k.lambda_tgt * r_tgt, -k.eta * clip_rank,
     )  # fmt: skip
     return math.fsum(terms)
+
+
+# The prompt-form controls: the nonce vocabulary of the meaningless append.
+NONCE_WORDS = frozenset({"blick", "dax", "wug", "fep", "toma", "zorp", "kiv", "lun", "mip", "gazzer", "tupa", "rif"})
+
+
+def wrong_field(task_obj: str, task_tgt: str, contexts: list[tuple[str, str]], method: str) -> tuple[int, str] | None:
+    """A control's wrong field: the first context (in clip-rank order) whose same field is non-empty
+    and names another object than the task's; failing that, the first whose other field names
+    neither task field. A field "names the same object" when equal or when one extends the other by
+    whole words ("black bowl" and "black bowl next to ramekin")."""
+
+    def same(a: str, b: str) -> bool:
+        return a == b or a.startswith(b + " ") or b.startswith(a + " ")
+
+    own, other = (0, 1) if method == "capsule_wrong_object" else (1, 0)
+    task = (task_obj, task_tgt)
+    for field, excluded in ((own, (task[own],)), (other, task)):
+        for rank, context in enumerate(contexts, start=1):
+            value = context[field]
+            if value and not any(same(value, e) for e in excluded):
+                return rank, value
+    return None
+
+
+def is_meaningless(text: str) -> bool:
+    """Nonce words separated by single spaces, the last possibly cut short (a length-matched append)."""
+    words = text.split(" ")
+    if not text or any(not w for w in words):
+        return False
+    return all(w in NONCE_WORDS for w in words[:-1]) and any(n.startswith(words[-1]) for n in NONCE_WORDS)
