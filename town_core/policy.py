@@ -1,8 +1,8 @@
 """The frozen-policy wrapper: one resolved prompt per episode, the policy the only actor.
 
-A policy is any object with `policy_id`, `parameter_sha256` and `infer(observation, prompt)`
-(LeRobot- and openpi-style policies fit with a three-line adapter). `PromptLockedPolicy` holds
-the episode's prompt, fixed before the first action, and refuses any other prompt until the
+A policy is any object with `policy_id`, `parameter_sha256`, `infer(observation, prompt)` and
+`reset()` (LeRobot's `select_action`/`reset` and openpi's `infer` fit with a three-line adapter).
+`PromptLockedPolicy` holds the episode's prompt, fixed before the first action, and refuses any other prompt until the
 episode ends; it never edits actions.
 """
 
@@ -24,6 +24,10 @@ class FrozenPolicy(Protocol):
 
     def infer(self, observation: Mapping[str, Any], prompt: str) -> Sequence[float]:
         """The action for `observation` under `prompt`."""
+        ...
+
+    def reset(self) -> None:
+        """Clear per-episode state (an action queue, a plan); called before each episode."""
         ...
 
 
@@ -49,6 +53,7 @@ class PromptLockedPolicy:
         """Fix the prompt for a new episode (resolve it before calling this)."""
         if self._prompt is not None:
             raise PromptLockError("an episode is already running; call end_episode() first")
+        self.policy.reset()
         self._prompt, self._steps = prompt, 0
 
     def act(self, observation: Mapping[str, Any], prompt: str | None = None) -> Sequence[float]:

@@ -1,0 +1,168 @@
+"""Recording executed episodes: the same trace for our simulator and for a user's own loop.
+
+    recorder = EpisodeRecorder(TownInterface(), policy, "traces/libero.mcap", backend="libero")
+    with recorder:
+        for task in tasks:
+            episode = recorder.start(task.language, episode_id=task.name, seed=task.seed)
+            obs = env.reset()
+            for _ in range(max_steps):
+                action = episode.act(obs, state_sha256=sha256_bytes(env.get_state()))
+                obs, _, done, _ = env.step(action)
+                if done:
+                    break
+            episode.finish(success=bool(done))
+
+`start` resolves the episode's one route and writes it before the first action; `act` asks the
+frozen policy, through `PromptLockedPolicy`, for the action under that route's prompt and writes
+the step (prompt hash, action, state hash, generator); `finish` writes the episode record. The
+trace's run header names the policy, so `town-verify` checks I2 on it, and it loads into the audit
+database like any other.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+from schema.errors import UsageError
+from schema.records import Episode, PolicyInfo, RunHeader, Scalar, Step
+from schema.writer import TraceWriter
+from town_core.interface import Resolution, TownInterface
+from town_core.policy import FrozenPolicy, PromptLockedPolicy
+
+
+class EpisodeRecorder:
+    """Writes one trace file of executed episodes, each under one resolved prompt."""
+
+    def __init__(
+        self,
+        town: TownInterface,
+        policy: FrozenPolicy,
+        path: str | Path,
+        *,
+        backend: str,
+        mujoco_version: str | None = None,
+        shard: int = 0,
+        flush_every: int = 1,
+    ) -> None:
+        """Open `path` with `town`'s run header, completed with the policy, backend version and shard."""
+        self.town = town
+        self.backend = backend
+        self.locked = PromptLockedPolicy(policy)
+        info = PolicyInfo(policy_id=policy.policy_id, parameter_sha256=policy.parameter_sha256)
+        self.header: RunHeader = town.header.model_copy(
+            update={"policy": info, "mujoco_version": mujoco_version, "shard": shard}
+        )
+        self.writer = TraceWriter(path, self.header, flush_every=flush_every)
+        self._episode: RecordedEpisode | None = None
+
+    def start(
+        self,
+        instruction: str,
+        *,
+        episode_id: str,
+        label: str | None = None,
+        suite: str | None = None,
+        task: str | None = None,
+        axis: str | None = None,
+        cell: str | None = None,
+        seed: int | None = None,
+    ) -> RecordedEpisode:
+        """Resolve the episode's prompt once, write its route, and lock the policy to that prompt."""
+        if self._episode is not None:
+            raise UsageError(f"episode {self._episode.episode_id} is still open; finish() it first")
+        resolution = self.town.resolve(instruction, label=label, input_id=episode_id)
+        self.writer.write(resolution.route)
+        self.locked.start_episode(resolution.prompt)
+        meta = {"suite": suite, "task": task, "axis": axis, "cell": cell, "seed": seed}
+        self._episode = RecordedEpisode(self, episode_id, resolution, meta)
+        return self._episode
+
+    def close(self) -> None:
+        """Close the trace (an unfinished episode is left without its episode record, as after a crash)."""
+        self.writer.close()
+
+    def __enter__(self) -> EpisodeRecorder:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def _finished(self) -> None:
+        self._episode = None
+        self.locked.end_episode()
+
+
+class RecordedEpisode:
+    """One open episode: its route is written; each `act` writes a step; `finish` the outcome."""
+
+    def __init__(self, recorder: EpisodeRecorder, episode_id: str, resolution: Resolution, meta: dict[str, Any]):
+        self._recorder = recorder
+        self.episode_id = episode_id
+        self.resolution = resolution
+        self._meta = meta
+        self.steps = 0
+        self._done = False
+
+    @property
+    def prompt(self) -> str:
+        """The episode's one prompt p*."""
+        return self.resolution.prompt
+
+    def act(
+        self, observation: Mapping[str, Any], *, state_sha256: str, proprio: Sequence[float] = ()
+    ) -> tuple[float, ...]:
+        """The frozen policy's action for `observation`, written as the episode's next step."""
+        if self._done:
+            raise UsageError(f"episode {self.episode_id} is finished")
+        action = tuple(float(a) for a in self._recorder.locked.act(observation))
+        if not all(math.isfinite(a) for a in action):
+            raise UsageError(f"episode {self.episode_id}: the policy returned a non-finite action at t={self.steps}")
+        header = self._recorder.header
+        assert header.policy is not None
+        self._recorder.writer.write(
+            Step(
+                episode_id=self.episode_id,
+                route_id=self.resolution.route.route_id,
+                t=self.steps,
+                prompt_sha256=self.resolution.prompt_sha256,
+                action=action,
+                state_sha256=state_sha256,
+                proprio=tuple(float(p) for p in proprio),
+                generator=header.policy.policy_id,
+                generator_sha256=header.policy.parameter_sha256,
+            )
+        )
+        self.steps += 1
+        return action
+
+    def finish(
+        self,
+        *,
+        success: bool | None,
+        initial_state_sha256: str | None = None,
+        model_sha256: str | None = None,
+        backend_config: Mapping[str, Scalar] | None = None,
+        perturbation: Mapping[str, Scalar] | None = None,
+    ) -> Episode:
+        """Write the episode record with its outcome and release the policy's prompt lock."""
+        if self._done:
+            raise UsageError(f"episode {self.episode_id} is already finished")
+        episode = Episode(
+            episode_id=self.episode_id,
+            route_id=self.resolution.route.route_id,
+            backend=self._recorder.backend,
+            steps=self.steps,
+            success=success,
+            initial_state_sha256=initial_state_sha256,
+            model_sha256=model_sha256,
+            backend_config=dict(backend_config or {}),
+            perturbation=dict(perturbation or {}),
+            **self._meta,
+        )
+        self._recorder.writer.write(episode)
+        self._done = True
+        self._recorder._finished()
+        return episode
