@@ -22,6 +22,7 @@ staged file in one transaction, in the order the files were given.
 
 from __future__ import annotations
 
+import json
 import os
 import sys
 import tempfile
@@ -193,14 +194,15 @@ class _Batch:
     def add_step(self, s: Step) -> None:
         self.rows["steps"].append((
             self.sha, self.run_id, s.episode_id, s.t, s.seq, s.route_id, s.prompt_sha256, s.state_sha256,
-            s.generator, s.generator_sha256, list(s.action),
+            s.generator, s.generator_sha256, list(s.action), list(s.proprio),
         ))  # fmt: skip
         self.size += 1
 
     def add_episode(self, e: Episode) -> None:
         self.rows["episodes"].append((
             self.sha, self.run_id, e.episode_id, e.seq, e.route_id, e.backend, e.suite, e.task, e.axis, e.cell,
-            e.seed, e.initial_state_sha256, e.steps, e.success,
+            e.seed, e.initial_state_sha256, e.steps, e.success, e.model_sha256,
+            json.dumps(e.backend_config, sort_keys=True), json.dumps(e.perturbation, sort_keys=True),
         ))  # fmt: skip
         self.size += 1
 

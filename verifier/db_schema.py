@@ -61,11 +61,13 @@ CHECKS = Table("checks", (
 EPISODES = Table("episodes", (
     *_EPISODE_KEY, ("seq", "BIGINT"), ("route_id", "VARCHAR"), ("backend", "VARCHAR"), ("suite", "VARCHAR"),
     ("task", "VARCHAR"), ("axis", "VARCHAR"), ("cell", "VARCHAR"), ("seed", "BIGINT"),
-    ("initial_state_sha256", "VARCHAR"), ("steps", "BIGINT"), ("success", "BOOLEAN"),
+    ("initial_state_sha256", "VARCHAR"), ("steps", "BIGINT"), ("success", "BOOLEAN"), ("model_sha256", "VARCHAR"),
+    ("backend_config", "JSON"), ("perturbation", "JSON"),
 ), tuple(c for c, _ in _EPISODE_KEY))  # fmt: skip
 STEPS = Table("steps", (
     *_EPISODE_KEY, ("t", "BIGINT"), ("seq", "BIGINT"), ("route_id", "VARCHAR"), ("prompt_sha256", "VARCHAR"),
     ("state_sha256", "VARCHAR"), ("generator", "VARCHAR"), ("generator_sha256", "VARCHAR"), ("action", "DOUBLE[]"),
+    ("proprio", "DOUBLE[]"),
 ), (*(c for c, _ in _EPISODE_KEY), "t"))  # fmt: skip
 LOADED_FILES = Table("loaded_files", (
     ("file_sha256", "VARCHAR"), ("path", "VARCHAR"), ("bytes", "BIGINT"), ("records", "BIGINT"),
