@@ -36,6 +36,8 @@ MethodName = Literal[
 ]
 # Scalar values of the free-form maps (backend configuration, perturbation parameters).
 Scalar = str | int | float | bool
+# A perturbation parameter: a scalar or a vector (a camera offset, a start pose).
+Parameter = Scalar | tuple[float, ...]
 
 
 class _Record(BaseModel):
@@ -416,7 +418,7 @@ class Episode(_Record):
     """SHA-256 of the backend's model (for MuJoCo: the MJCF text), if it has one."""
     backend_config: dict[str, Scalar] = {}
     """What, besides task, axis and seed, the backend needs to rebuild the episode (image size, rates)."""
-    perturbation: dict[str, Scalar] = {}
+    perturbation: dict[str, Parameter] = {}
     """What the episode's perturbation changed, and by how much (informative; derived from the seed)."""
     steps: int = Field(ge=0)
     """Number of control steps executed."""

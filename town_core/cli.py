@@ -67,10 +67,19 @@ def build_parser() -> argparse.ArgumentParser:
     report.add_argument("paths", nargs="+", help="trace files or folders, or one .duckdb audit database")
     report.add_argument("--out", required=True, help="folder for report.md, report.html and the PNG plots")
 
+    # The CLI is the composition root: `replay` depends on `town_core`, not the other way round,
+    # so its commands are imported here, lazily, like the verifier's.
+    from replay.cli import add_eval_arguments, add_replay_arguments
+
+    add_eval_arguments(sub.add_parser("eval", help="paired simulated evaluation on the embedded MuJoCo tabletop"))
+    add_replay_arguments(sub.add_parser("replay", help="re-execute recorded episodes and report where they diverge"))
+
     demo = sub.add_parser(
-        "demo", help="the main job: route the embedded LIBERO tasks with each method into traces/, then verify"
+        "demo", help="the main job: LIBERO routing audit, paired MuJoCo evaluation, verify, replay, report"
     )
-    demo.add_argument("--out-dir", default="traces", help="folder for the traces (default: traces/)")
+    demo.add_argument("--out-dir", default="traces", help="folder for traces and report (default: traces/)")
+    demo.add_argument("--jobs", type=int, default=None, help="evaluation workers (default: up to 2)")
+    demo.add_argument("--episodes-per-cell", type=int, default=1, help="episodes per cell (default: 1)")
     return parser
 
 
@@ -110,9 +119,9 @@ def _print_counts(title: str, counts: Counter[str]) -> None:
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
-    from town_core.demo import run_demo, verify_demo
+    from replay.demo import run_main_job
 
-    return verify_demo(run_demo(Path(args.out_dir)))
+    return run_main_job(Path(args.out_dir), jobs=args.jobs, episodes_per_cell=args.episodes_per_cell)
 
 
 def cmd_verify(args: argparse.Namespace) -> int:
@@ -168,7 +177,21 @@ def cmd_sql(args: argparse.Namespace) -> int:
     return run_sql(args)
 
 
+def cmd_eval(args: argparse.Namespace) -> int:
+    from replay.cli import run_eval_command
+
+    return run_eval_command(args)
+
+
+def cmd_replay(args: argparse.Namespace) -> int:
+    from replay.cli import run_replay_command
+
+    return run_replay_command(args)
+
+
 COMMANDS = {
+    "eval": cmd_eval,
+    "replay": cmd_replay,
     "route": cmd_route,
     "verify": cmd_verify,
     "db": cmd_db,
@@ -184,6 +207,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of `town`; returns the exit code."""
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
     os.environ.setdefault("TRANSFORMERS_OFFLINE", "1")
+    # Headless rendering; set before mujoco is first imported.
+    os.environ.setdefault("MUJOCO_GL", "egl")
     args = build_parser().parse_args(argv)
     return run_guarded(COMMANDS[args.command], args, f"town {args.command}")
 

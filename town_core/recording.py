@@ -27,7 +27,7 @@ from pathlib import Path
 from typing import Any
 
 from schema.errors import UsageError
-from schema.records import Episode, PolicyInfo, RunHeader, Scalar, Step
+from schema.records import Episode, Parameter, PolicyInfo, RunHeader, Scalar, Step
 from schema.writer import TraceWriter
 from town_core.interface import Resolution, TownInterface
 from town_core.policy import FrozenPolicy, PromptLockedPolicy
@@ -145,7 +145,7 @@ class RecordedEpisode:
         initial_state_sha256: str | None = None,
         model_sha256: str | None = None,
         backend_config: Mapping[str, Scalar] | None = None,
-        perturbation: Mapping[str, Scalar] | None = None,
+        perturbation: Mapping[str, Parameter] | None = None,
     ) -> Episode:
         """Write the episode record with its outcome and release the policy's prompt lock."""
         if self._done:

@@ -1,0 +1,125 @@
+"""`town eval` and `town replay`: argument parsing and output (the work is in `evaluate`, `replayer`).
+
+Exit codes of `town replay`: 0 every episode replayed identically, 1 an episode diverged, 2 an
+episode cannot be replayed here (unknown backend, another MuJoCo version, model or policy hash)
+or a trace is damaged, 3 bad usage. A damaged trace is reported after the episodes before the
+damage have been replayed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from schema.cli_support import EXIT_DATA, EXIT_OK, EXIT_USAGE, EXIT_VIOLATION
+from schema.errors import TraceError, UsageError
+
+
+def _names(text: str) -> tuple[str, ...]:
+    return tuple(part.strip() for part in text.split(",") if part.strip())
+
+
+def add_eval_arguments(p: argparse.ArgumentParser) -> None:
+    """Options of `town eval`."""
+    from replay.evaluate import DEFAULT_METHODS
+    from replay.sim.axes import CELL_AXES
+    from replay.sim.tasks import SUITES
+
+    p.add_argument("--suites", default=",".join(SUITES), help=f"comma-separated (default: {','.join(SUITES)})")
+    p.add_argument("--axes", default=",".join(CELL_AXES),
+                   help=f"comma-separated cells, 'none' = unperturbed (default: {','.join(CELL_AXES)})")  # fmt: skip
+    p.add_argument("--episodes-per-cell", type=int, default=1, help="episodes per (suite, axis) cell (default: 1)")
+    p.add_argument("--methods", default=",".join(DEFAULT_METHODS),
+                   help=f"comma-separated methods (default: {','.join(DEFAULT_METHODS)})")  # fmt: skip
+    p.add_argument("--profile", default="strict", help="strict (default) or paper")
+    p.add_argument("--renderer", default="openvla-oft", help="prompt renderer (default: openvla-oft)")
+    p.add_argument("--memory", default=None, help="memory JSON file (default: the embedded LIBERO memory)")
+    p.add_argument("--seed", type=int, default=0, help="run seed; every episode's seed derives from it (default: 0)")
+    p.add_argument("--jobs", type=int, default=1, help="worker processes, one trace per method each (default: 1)")
+    p.add_argument("--out", required=True, help="folder for the traces and summary.json")
+    p.add_argument("--force", action="store_true", help="replace eval traces already in --out")
+
+
+def eval_config(args: argparse.Namespace):  # type: ignore[no-untyped-def]
+    """The EvalConfig the parsed options name."""
+    from replay.evaluate import EvalConfig
+
+    return EvalConfig(
+        suites=_names(args.suites),
+        axes=_names(args.axes),
+        episodes_per_cell=args.episodes_per_cell,
+        methods=_names(args.methods),
+        profile=args.profile,
+        renderer=args.renderer,
+        memory=args.memory,
+        seed=args.seed,
+    )
+
+
+def run_eval_command(args: argparse.Namespace) -> int:
+    """`town eval`: run, write summary.json, print the summary table."""
+    from replay.evaluate import format_summary, plan, run_eval
+
+    config = eval_config(args)
+    if not 1 <= args.jobs <= 64:
+        raise UsageError(f"--jobs must be between 1 and 64, got {args.jobs}")
+    out = Path(args.out)
+    episodes = len(plan(config)) * len(config.methods)
+    print(f"eval {config.run_id}: {episodes} episodes ({len(config.methods)} methods, paired) -> {out}/",
+          file=sys.stderr)  # fmt: skip
+    result = run_eval(config, out, jobs=args.jobs, force=args.force)
+    summary = {
+        "run_id": config.run_id,
+        "traces": [p.name for p in result.traces],
+        "outcomes": [{"method": m, "suite": s, "axis": a, "successes": k, "episodes": n}
+                     for (m, s, a), (k, n) in sorted(result.outcomes.items())],  # fmt: skip
+    }
+    (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n", encoding="utf-8")
+    print(format_summary(result, config))
+    print(f"traces: {', '.join(str(p) for p in result.traces)}")
+    return EXIT_OK
+
+
+def add_replay_arguments(p: argparse.ArgumentParser) -> None:
+    """Options of `town replay`."""
+    p.add_argument("traces", nargs="+", help="trace files or folders")
+    p.add_argument("--episode", action="append", default=None, metavar="ID",
+                   help="replay only this episode id (repeatable)")  # fmt: skip
+    p.add_argument("--json", default=None, help="also write the results as JSON to this file")
+
+
+def run_replay_command(args: argparse.Namespace) -> int:
+    """`town replay`: one line per episode, then the exit code of the worst outcome."""
+    from replay.replayer import replay_file
+    from verifier.cli import trace_files
+
+    files = trace_files(args.traces)
+    results, damaged = [], []
+    for path in files:
+        try:
+            for r in replay_file(path, episode_ids=args.episode):
+                results.append(r)
+                print(f"{r.file}  {r.episode_id}  {r.describe()}  ({r.seconds:.2f} s)")
+        except TraceError as err:
+            damaged.append(f"{path}: {err}")
+            print(f"{path}: cannot read further: {err}", file=sys.stderr)
+    if args.episode and not results and not damaged:
+        raise UsageError(f"no episode {', '.join(args.episode)} in {', '.join(map(str, files))}")
+    counts = {s: sum(r.status == s for r in results) for s in ("identical", "diverged", "unreplayable")}
+    tail = f"; {len(damaged)} damaged file(s)" if damaged else ""
+    print(f"{len(results)} episodes: {counts['identical']} identical, {counts['diverged']} diverged, "
+          f"{counts['unreplayable']} unreplayable{tail}")  # fmt: skip
+    if args.json:
+        rows = [{"file": r.file, "episode_id": r.episode_id, "status": r.status, "steps": r.steps,
+                 "seconds": r.seconds, "reason": r.reason,
+                 "divergence": None if r.divergence is None else vars(r.divergence)} for r in results]  # fmt: skip
+        blob = json.dumps({"episodes": rows, "damaged": damaged}, indent=2)
+        Path(args.json).write_text(blob + "\n", encoding="utf-8")
+    if damaged or counts["unreplayable"]:
+        return EXIT_DATA
+    return EXIT_VIOLATION if counts["diverged"] else EXIT_OK
+
+
+__all__ = ["EXIT_USAGE", "add_eval_arguments", "add_replay_arguments", "run_eval_command", "run_replay_command"]

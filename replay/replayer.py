@@ -1,0 +1,265 @@
+"""Re-executing recorded simulated episodes and finding where they diverge from their trace.
+
+For each episode the replayer rebuilds the environment from the recorded backend, task, axis,
+seed and backend configuration, checks that the model hashes as recorded, and runs the policy
+named in the run header under the route's resolved prompt. At every step it compares, in this
+order, the prompt hash, the simulator state hash (and the proprioception), and the action with
+what the trace logged, then steps with the re-inferred action. The first difference ends the
+episode's replay and is reported with the quantity and its size. An episode that cannot be
+replayed here (unknown backend, another MuJoCo version, model or policy hash) is reported with
+the reason, never silently skipped.
+
+Steps come before their episode record in a trace, so they are buffered one episode at a time:
+memory stays bounded by the longest episode, not the file.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TYPE_CHECKING, Literal
+
+from schema.hashing import sha256_text
+from schema.io import iter_trace
+from schema.records import Episode, Route, RunHeader, Step
+
+if TYPE_CHECKING:
+    from replay.policy.reference import ReferencePolicy
+    from replay.sim.env import TabletopEnv
+
+Status = Literal["identical", "diverged", "unreplayable"]
+
+
+@dataclass(frozen=True)
+class Divergence:
+    """The first place where a replay differs from its trace."""
+
+    # Control step (0-based); -1 for a difference before the first step (initial state).
+    t: int
+    # "prompt", "initial_state", "state", "proprio", "action", "steps" or "success".
+    quantity: str
+    # One line: what was logged, what the replay found.
+    detail: str
+    # Largest absolute difference, for numeric quantities.
+    magnitude: float | None = None
+
+
+@dataclass(frozen=True)
+class EpisodeReplay:
+    """The outcome of replaying one episode."""
+
+    file: str
+    episode_id: str
+    status: Status
+    steps: int
+    seconds: float
+    divergence: Divergence | None = None
+    # Why the episode could not be replayed here (status "unreplayable").
+    reason: str | None = None
+
+    def describe(self) -> str:
+        """One line for the table."""
+        if self.status == "identical":
+            return f"identical over {self.steps} steps"
+        if self.status == "unreplayable":
+            return f"cannot replay here: {self.reason}"
+        d = self.divergence
+        assert d is not None
+        where = "before the first step" if d.t < 0 else f"at step {d.t}"
+        return f"diverged {where}: {d.quantity}: {d.detail}"
+
+
+class _Unreplayable(Exception):  # noqa: N818 - internal control flow, never escapes this module
+    pass
+
+
+@dataclass
+class _Context:
+    header: RunHeader
+    # Why no episode of this file can be replayed here, if so.
+    problem: str | None
+    # Reference policies by image size, each checked against the header's parameter hash.
+    policies: dict[int, ReferencePolicy] = field(default_factory=dict)
+
+    def policy(self, image_size: int) -> ReferencePolicy:
+        """The header's policy for `image_size` images, or raise _Unreplayable."""
+        from replay.policy.reference import ReferencePolicy
+
+        if image_size not in self.policies:
+            assert self.header.policy is not None
+            policy = ReferencePolicy(renderer=self.header.renderer, image_size=image_size)
+            recorded = self.header.policy.parameter_sha256
+            if policy.parameter_sha256 != recorded:
+                raise _Unreplayable(f"policy parameter hash differs: recorded {recorded[:12]}..., "
+                                    f"here {policy.parameter_sha256[:12]}...")  # fmt: skip
+            self.policies[image_size] = policy
+        return self.policies[image_size]
+
+
+def replay_file(path: str | Path, *, episode_ids: Sequence[str] | None = None) -> Iterator[EpisodeReplay]:
+    """Replay every episode of one trace (or those in `episode_ids`), yielding one result each.
+
+    Raises the reader's `TraceError` for a damaged file, after yielding the episodes before it.
+    """
+    name = str(path)
+    ctx: _Context | None = None
+    routes: dict[str, Route] = {}
+    steps: dict[str, list[Step]] = {}
+    wanted = set(episode_ids) if episode_ids else None
+    for record in iter_trace(path):
+        if isinstance(record, RunHeader):
+            ctx = _Context(record, _problem(record))
+        elif isinstance(record, Route):
+            routes[record.route_id] = record
+        elif isinstance(record, Step):
+            if wanted is None or record.episode_id in wanted:
+                steps.setdefault(record.episode_id, []).append(record)
+        elif isinstance(record, Episode):
+            if wanted is not None and record.episode_id not in wanted:
+                continue
+            assert ctx is not None
+            logged = steps.pop(record.episode_id, [])
+            yield _replay_episode(name, ctx, routes.get(record.route_id), record, logged)
+
+
+def _problem(header: RunHeader) -> str | None:
+    """Why this file's episodes cannot be replayed here, or None."""
+    import mujoco
+
+    from replay.policy.reference import POLICY_ID
+
+    if header.policy is None:
+        return "the run header names no policy"
+    if header.mujoco_version != mujoco.__version__:
+        return f"recorded with MuJoCo {header.mujoco_version}, this machine has {mujoco.__version__}"
+    if header.policy.policy_id != POLICY_ID:
+        return f"policy {header.policy.policy_id!r} is not available here (known: {POLICY_ID})"
+    return None
+
+
+def _replay_episode(file: str, ctx: _Context, route: Route | None, episode: Episode,
+                    logged: list[Step]) -> EpisodeReplay:  # fmt: skip
+    start = time.perf_counter()
+
+    def result(status: Status, divergence: Divergence | None = None, reason: str | None = None,
+               n: int = 0) -> EpisodeReplay:  # fmt: skip
+        return EpisodeReplay(file, episode.episode_id, status, n, time.perf_counter() - start, divergence, reason)
+
+    try:
+        env = _environment(ctx, route, episode)
+    except _Unreplayable as why:
+        return result("unreplayable", reason=str(why))
+    try:
+        assert route is not None
+        try:
+            policy = ctx.policy(env.image_size)
+        except _Unreplayable as why:
+            return result("unreplayable", reason=str(why))
+        divergence, n = _compare(env, policy, route, episode, logged)
+    finally:
+        env.close()
+    return result("identical" if divergence is None else "diverged", divergence, n=n)
+
+
+def _environment(ctx: _Context, route: Route | None, episode: Episode) -> TabletopEnv:
+    from replay.evaluate import BACKEND
+    from replay.sim.env import TabletopEnv
+    from replay.sim.tasks import task_by_name
+
+    if ctx.problem is not None:
+        raise _Unreplayable(ctx.problem)
+    if episode.backend != BACKEND:
+        raise _Unreplayable(f"unknown backend {episode.backend!r} (this replayer runs {BACKEND})")
+    if route is None:
+        raise _Unreplayable(f"route {episode.route_id} is not in the file")
+    if episode.task is None or episode.axis is None or episode.seed is None:
+        raise _Unreplayable("the episode record lacks its task, axis or seed")
+    try:
+        task = task_by_name(episode.task)
+    except KeyError:
+        raise _Unreplayable(f"unknown task {episode.task!r}") from None
+    size = episode.backend_config.get("image_size", 128)
+    if not isinstance(size, int) or isinstance(size, bool):
+        raise _Unreplayable(f"backend_config.image_size is {size!r}, not an integer")
+    try:
+        env = TabletopEnv(task, episode.axis, episode.seed, image_size=size)
+    except ValueError as err:
+        raise _Unreplayable(str(err)) from None
+    if episode.model_sha256 is not None and env.model_sha256 != episode.model_sha256:
+        env.close()
+        raise _Unreplayable(f"model hash differs: recorded {episode.model_sha256[:12]}..., "
+                            f"rebuilt {env.model_sha256[:12]}...")  # fmt: skip
+    return env
+
+
+def _compare(env: TabletopEnv, policy: ReferencePolicy, route: Route, episode: Episode,
+             logged: list[Step]) -> tuple[Divergence | None, int]:  # fmt: skip
+    prompt = route.resolved_prompt
+    prompt_hash = sha256_text(prompt)
+    obs = env.reset()
+    if episode.initial_state_sha256 is not None and env.initial_state_sha256 != episode.initial_state_sha256:
+        return Divergence(-1, "initial_state", _hashes(episode.initial_state_sha256, env.initial_state_sha256)), 0
+    policy.reset()
+    success = False
+    for step in logged:
+        t = step.t
+        if step.prompt_sha256 != prompt_hash:
+            return Divergence(t, "prompt", _hashes(step.prompt_sha256, prompt_hash)), t
+        proprio = tuple(float(p) for p in obs["proprio"])
+        state = env.state_sha256()
+        if state != step.state_sha256:
+            gap = _gap(step.proprio, proprio) if step.proprio else None
+            extra = f"; proprio differs by up to {gap:.3g}" if gap else "; proprio equal"
+            return Divergence(t, "state", _hashes(step.state_sha256, state) + extra, gap), t
+        if step.proprio and tuple(step.proprio) != proprio:
+            gap = _gap(step.proprio, proprio)
+            return Divergence(t, "proprio", f"differs by up to {gap:.3g}", gap), t
+        action = tuple(float(a) for a in policy.infer(obs, prompt))
+        if action != tuple(step.action):
+            gap = _gap(step.action, action)
+            index = _first_index(step.action, action)
+            detail = f"action[{index}] logged {_at(step.action, index)}, replayed {_at(action, index)}"
+            return Divergence(t, "action", detail + (f" (max |diff| {gap:.3g})" if gap is not None else ""), gap), t
+        if success:
+            return Divergence(t, "steps", "the goal already held: the episode should have ended"), t
+        obs = env.step(action)
+        success = env.success()
+    n = len(logged)
+    if n != episode.steps:
+        return Divergence(n, "steps", f"episode record says {episode.steps} steps, {n} logged"), n
+    if not success and n < _max_steps(episode):
+        return Divergence(n, "steps", f"logged {n} steps, but the goal does not hold and the budget is not spent"), n
+    if episode.success is not None and success != episode.success:
+        return Divergence(n, "success", f"logged success={episode.success}, replayed {success}"), n
+    return None, n
+
+
+def _max_steps(episode: Episode) -> int:
+    from replay.sim.tasks import task_by_name
+
+    assert episode.task is not None
+    return task_by_name(episode.task).max_steps
+
+
+def _hashes(logged: str, replayed: str) -> str:
+    return f"logged {logged[:12]}..., replayed {replayed[:12]}..."
+
+
+def _gap(a: Sequence[float], b: Sequence[float]) -> float | None:
+    if len(a) != len(b):
+        return None
+    return max((abs(x - y) for x, y in zip(a, b, strict=True)), default=0.0)
+
+
+def _first_index(a: Sequence[float], b: Sequence[float]) -> int:
+    for i, (x, y) in enumerate(zip(a, b, strict=False)):
+        if x != y and not (math.isnan(x) and math.isnan(y)):
+            return i
+    return min(len(a), len(b))
+
+
+def _at(values: Sequence[float], i: int) -> str:
+    return repr(values[i]) if i < len(values) else "<missing>"

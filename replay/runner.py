@@ -1,0 +1,39 @@
+"""The episode loop shared by evaluation: the simulator steps, the recorder writes."""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING
+
+from schema.records import Episode, Scalar
+
+if TYPE_CHECKING:
+    from replay.sim.env import TabletopEnv
+    from town_core.recording import RecordedEpisode
+
+
+def backend_config(env: TabletopEnv) -> dict[str, Scalar]:
+    """What the replayer needs besides task, axis and seed to rebuild `env`."""
+    return {"image_size": env.image_size}
+
+
+def run_episode(env: TabletopEnv, episode: RecordedEpisode, max_steps: int) -> Episode:
+    """Run one recorded episode from `env`'s initial state until success or `max_steps`.
+
+    Each step records the hash of the simulator state the policy observed and its proprioception;
+    the episode ends at the first step after which the goal holds, as LIBERO's evaluation does.
+    """
+    obs = env.reset()
+    success = False
+    for _ in range(max_steps):
+        action = episode.act(obs, state_sha256=env.state_sha256(), proprio=obs["proprio"])
+        obs = env.step(action)
+        success = env.success()
+        if success:
+            break
+    return episode.finish(
+        success=success,
+        initial_state_sha256=env.initial_state_sha256,
+        model_sha256=env.model_sha256,
+        backend_config=backend_config(env),
+        perturbation=env.perturbation.as_dict(),
+    )
