@@ -8,6 +8,8 @@ Control runs at CONTROL_HZ with SUBSTEPS physics steps per action. The whole epi
 from __future__ import annotations
 
 import hashlib
+import importlib
+import importlib.util
 import math
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import replace
@@ -43,6 +45,17 @@ FRONT_SIZE = (240, 320)  # height, width
 _NOISE_STREAM = 5
 
 Array = npt.NDArray[Any]
+
+
+def _load_triton_first() -> None:
+    """Import triton (torch's compiler) before the first GL context, if it is installed.
+
+    Mesa's software EGL (llvmpipe) and triton each load an LLVM; measured here, importing triton
+    after a GL context exists (as loading the text encoder after a first render does) segfaults,
+    while importing it first is safe. Costs about 0.3 s once per process.
+    """
+    if importlib.util.find_spec("triton") is not None:
+        importlib.import_module("triton")
 
 
 class Observation(Mapping[str, Any]):
@@ -178,6 +191,7 @@ class TabletopEnv:
 
     def _render(self, qpos: Array, t: int) -> tuple[Array, Array]:
         if self._renderer is None:
+            _load_triton_first()
             self._renderer = mujoco.Renderer(self.model, self.image_size, self.image_size)
         r, rd = self._renderer, self._scene_data(qpos)
         r.disable_depth_rendering()
@@ -199,6 +213,7 @@ class TabletopEnv:
     def render_front(self) -> npt.NDArray[np.uint8]:
         """An RGB image of the current state from the front camera, for humans (no noise, 240x320)."""
         if self._front is None:
+            _load_triton_first()
             self._front = mujoco.Renderer(self.model, *FRONT_SIZE)
         self._front.update_scene(self._scene_data(self.data.qpos.copy()), "front")
         return np.array(self._front.render(), dtype=np.uint8)

@@ -213,3 +213,21 @@ def test_spatial_clause_picks_exactly_one_bowl_in_every_layout() -> None:
                 by_id = {p.instance: p for p in sample_layout(task, layout_rng(task, seed), wide=wide).objects}
                 assert _holds(clause, by_id["black_bowl_1"], by_id, strict=True)
                 assert _holds(clause, by_id["black_bowl_2"], by_id, strict=False)
+
+
+def test_loading_the_text_encoder_after_a_first_render_does_not_crash() -> None:
+    """Regression: triton imported after Mesa's EGL context segfaulted the process (both bring an LLVM)."""
+    import subprocess
+    import sys
+
+    code = (
+        "from replay.sim.env import TabletopEnv\n"
+        "from replay.sim.tasks import tasks\n"
+        "env = TabletopEnv(tasks('object')[0], 'none', 0)\n"
+        "env.reset()['image']\n"
+        "env.close()\n"
+        "import triton\n"
+        "print('alive')\n"
+    )
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0 and done.stdout.strip() == "alive", done.stderr[-500:]
