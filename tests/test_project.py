@@ -45,11 +45,18 @@ def test_importing_town_core_stays_light() -> None:
     assert out.stdout.strip() == "[]"
 
 
-def test_placeholder_packages_import() -> None:
+def test_packages_name_their_api() -> None:
     import replay
     import verifier
 
-    assert verifier.__doc__ and replay.__doc__
+    assert verifier.__doc__ and replay.__doc__ and "replay_file" in replay.__doc__
+
+
+def test_replaying_needs_no_text_encoder() -> None:
+    code = "import replay.replayer, replay.policy.reference, sys; print(sorted(m for m in ('torch', 'faiss') " \
+        "if m in sys.modules))"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, cwd=ROOT)
+    assert out.stdout.strip() == "[]"
 
 
 def test_embedded_data_says_where_it_comes_from() -> None:

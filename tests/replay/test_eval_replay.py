@@ -166,3 +166,15 @@ def test_eval_refuses_to_overwrite_without_force(eval_dir: Path, capsys: pytest.
     assert main(["eval", "--out", str(eval_dir), "--suites", "object", "--axes", "none"]) == 3
     assert "pass --force" in capsys.readouterr().err
     assert {p.name: p.stat().st_mtime_ns for p in eval_dir.glob("*.mcap")} == before
+
+
+def test_main_job_runs_verifies_replays_and_reports(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """`town demo` on the embedded defaults, as the README's first command runs it."""
+    assert main(["demo", "--out-dir", str(tmp_path / "traces"), "--jobs", "2"]) == 0
+    out = capsys.readouterr().out
+    for stage in ("1/5 routing audit", "2/5 paired evaluation", "3/5 verification", "4/5 replay", "5/5 report"):
+        assert stage in out
+    assert "diverged" not in out and "cannot replay" not in out
+    episodes = [e for p in sorted((tmp_path / "traces/eval").glob("*.mcap")) for e in read_trace(p).episodes]
+    assert len(episodes) == 4 * 8 * 3  # suites x cells x methods
+    assert (tmp_path / "traces/report/report.html").stat().st_size > 0
