@@ -383,6 +383,8 @@ class Step(_Record):
     `mj_getState(mjSTATE_INTEGRATION)`)."""
     proprio: tuple[float, ...] = ()
     """The proprioceptive reading the policy saw at this step (empty when not logged)."""
+    timestamp: float | None = None
+    """Seconds since the episode started, for logged episodes (a LeRobot frame's `timestamp`)."""
     generator: str
     """policy_id of the generator of this action."""
     generator_sha256: Sha256
@@ -420,6 +422,9 @@ class Episode(_Record):
     """What, besides task, axis and seed, the backend needs to rebuild the episode (image size, rates)."""
     perturbation: dict[str, Parameter] = {}
     """What the episode's perturbation changed, and by how much (informative; derived from the seed)."""
+    route_origin: Literal["recorded", "re_resolved"] | None = None
+    """Imported episodes: "recorded" when the route comes from the deployed gate's route trace,
+    "re_resolved" when the importer resolved it again with the frozen configuration."""
     steps: int = Field(ge=0)
     """Number of control steps executed."""
     success: bool | None = None
