@@ -45,9 +45,14 @@ class EpisodeRecorder:
         backend: str,
         mujoco_version: str | None = None,
         shard: int = 0,
-        flush_every: int = 1,
+        flush_every: int = 64,
     ) -> None:
-        """Open `path` with `town`'s run header, completed with the policy, backend version and shard."""
+        """Open `path` with `town`'s run header, completed with the policy, backend version and shard.
+
+        Every route and every episode record is flushed as soon as it is written, so a killed run
+        keeps every decided route and every finished episode; steps are flushed in chunks of
+        `flush_every` records (a chunk per step would triple the file).
+        """
         self.town = town
         self.backend = backend
         self.locked = PromptLockedPolicy(policy)
@@ -75,6 +80,7 @@ class EpisodeRecorder:
             raise UsageError(f"episode {self._episode.episode_id} is still open; finish() it first")
         resolution = self.town.resolve(instruction, label=label, input_id=episode_id)
         self.writer.write(resolution.route)
+        self.writer.flush()
         self.locked.start_episode(resolution.prompt)
         meta = {"suite": suite, "task": task, "axis": axis, "cell": cell, "seed": seed}
         self._episode = RecordedEpisode(self, episode_id, resolution, meta)
@@ -163,6 +169,7 @@ class RecordedEpisode:
             **self._meta,
         )
         self._recorder.writer.write(episode)
+        self._recorder.writer.flush()
         self._done = True
         self._recorder._finished()
         return episode
