@@ -22,11 +22,13 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Literal
 
+from replay.logged import LoggedOptions, is_logged, replay_logged
 from schema.hashing import sha256_text
 from schema.io import iter_trace
 from schema.records import Episode, Route, RunHeader, Step
 
 if TYPE_CHECKING:
+    from replay.piper import PiperModel
     from replay.policy.reference import ReferencePolicy
     from replay.sim.env import TabletopEnv
 
@@ -59,6 +61,8 @@ class EpisodeReplay:
     divergence: Divergence | None = None
     # Why the episode could not be replayed here (status "unreplayable").
     reason: str | None = None
+    # Further findings, one line each (logged episodes: errors, joint limits, spikes, plots).
+    details: tuple[str, ...] = ()
 
     def describe(self) -> str:
         """One line for the table."""
@@ -99,16 +103,20 @@ class _Context:
         return self.policies[image_size]
 
 
-def replay_file(path: str | Path, *, episode_ids: Sequence[str] | None = None) -> Iterator[EpisodeReplay]:
+def replay_file(path: str | Path, *, episode_ids: Sequence[str] | None = None,
+                logged: LoggedOptions | None = None) -> Iterator[EpisodeReplay]:  # fmt: skip
     """Replay every episode of one trace (or those in `episode_ids`), yielding one result each.
 
-    Raises the reader's `TraceError` for a damaged file, after yielding the episodes before it.
+    Simulated episodes re-run on the tabletop; logged (imported LeRobot) episodes replay their
+    commands on the PiPER arm model with `logged` options. Raises the reader's `TraceError` for a
+    damaged file, after yielding the episodes before it.
     """
     name = str(path)
     ctx: _Context | None = None
     routes: dict[str, Route] = {}
     steps: dict[str, list[Step]] = {}
     wanted = set(episode_ids) if episode_ids else None
+    arms: dict[str, PiperModel] = {}
     for record in iter_trace(path):
         if isinstance(record, RunHeader):
             ctx = _Context(record, _problem(record))
@@ -121,8 +129,12 @@ def replay_file(path: str | Path, *, episode_ids: Sequence[str] | None = None) -
             if wanted is not None and record.episode_id not in wanted:
                 continue
             assert ctx is not None
-            logged = steps.pop(record.episode_id, [])
-            yield _replay_episode(name, ctx, routes.get(record.route_id), record, logged)
+            episode_steps = steps.pop(record.episode_id, [])
+            route = routes.get(record.route_id)
+            if is_logged(record):
+                yield _replay_logged_episode(name, route, record, episode_steps, logged or LoggedOptions(), arms)
+            else:
+                yield _replay_episode(name, ctx, route, record, episode_steps)
 
 
 def _problem(header: RunHeader) -> str | None:
@@ -162,6 +174,26 @@ def _replay_episode(file: str, ctx: _Context, route: Route | None, episode: Epis
     finally:
         env.close()
     return result("identical" if divergence is None else "diverged", divergence, n=n)
+
+
+def _replay_logged_episode(file: str, route: Route | None, episode: Episode, logged: list[Step],
+                           options: LoggedOptions, arms: dict[str, PiperModel]) -> EpisodeReplay:  # fmt: skip
+    from replay.piper import load_piper_model
+
+    start = time.perf_counter()
+    if route is None:
+        return EpisodeReplay(file, episode.episode_id, "unreplayable", 0, 0.0,
+                             reason=f"route {episode.route_id} is not in the file")  # fmt: skip
+    key = options.model_path or ""
+    if key not in arms:
+        arms[key] = load_piper_model(options.model_path)
+    divergence, lines, _ = replay_logged(route, episode, logged, arms[key], options)
+    if divergence is None and len(logged) != episode.steps:
+        said = f"episode record says {episode.steps} steps, {len(logged)} logged"
+        divergence = Divergence(len(logged), "steps", said)
+    status: Status = "identical" if divergence is None else "diverged"
+    return EpisodeReplay(file, episode.episode_id, status, len(logged), time.perf_counter() - start, divergence,
+                         details=tuple(lines))  # fmt: skip
 
 
 def _environment(ctx: _Context, route: Route | None, episode: Episode) -> TabletopEnv:
