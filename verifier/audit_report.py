@@ -134,6 +134,53 @@ def success_blocks(con: duckdb.DuckDBPyConnection, out: Path) -> list[Block]:
     return blocks
 
 
+def unpaired_blocks(con: duckdb.DuckDBPyConnection) -> list[Block]:
+    """Episodes without an initial-state hash (logged trials): methods compared per suite (scene).
+
+    Physical trials cannot be paired on an initial state, so each pair of methods is compared per
+    scene and over all scenes with Wilson intervals and the two-sided Fisher exact test, as the
+    paper's PiPER table does.
+    """
+    rows = _fetch(con, """
+        SELECT u.method, u.profile, coalesce(e.suite, '-') AS suite, count(*) AS n,
+               count(*) FILTER (WHERE e.success) AS k
+        FROM episodes e JOIN runs u USING (file_sha256)
+        WHERE e.initial_state_sha256 IS NULL AND e.success IS NOT NULL
+        GROUP BY ALL""")
+    if not rows:
+        return []
+    counts: dict[tuple[str, str], list[int]] = defaultdict(lambda: [0, 0])
+    for r in rows:
+        for scene in (r["suite"], "all scenes"):
+            counts[(_arm(r), scene)][0] += int(r["k"])
+            counts[(_arm(r), scene)][1] += int(r["n"])
+    arms = sorted({arm for arm, _ in counts})
+    scenes = sorted({s for _, s in counts if s != "all scenes"}) + ["all scenes"]
+
+    def cell(k: int, n: int) -> str:
+        ci = stats.wilson(k, n)
+        return f"{_pct(k, n)} [{100 * ci.low:.1f}, {100 * ci.high:.1f}]"
+
+    table = []
+    for scene in scenes:
+        for i, a in enumerate(arms):
+            for b in arms[i + 1:]:
+                if (a, scene) in counts and (b, scene) in counts:
+                    (ka, na), (kb, nb) = counts[(a, scene)], counts[(b, scene)]
+                    p = stats.fisher_exact(kb, nb, ka, na).p_value
+                    diff = 100 * (kb / nb - ka / na)
+                    table.append((scene, a, cell(ka, na), b, cell(kb, nb), f"{diff:+.2f}", f"{p:.3g}"))
+    if not table:
+        return []
+    return [
+        _heading("Logged trials by scene (unpaired)"),
+        _para("Episodes without an initial-state hash (imported real-robot trials) cannot be paired: each pair of "
+              "methods is compared per scene (the episode's suite) with Wilson 95% intervals and the two-sided "
+              "Fisher exact test."),
+        _table(("scene", "A", "SR A % [Wilson 95%]", "B", "SR B % [Wilson 95%]", "B - A", "Fisher p"), table),
+    ]  # fmt: skip
+
+
 def paired_blocks(con: duckdb.DuckDBPyConnection, out: Path) -> list[Block]:
     """Paired comparisons on matched initial states: McNemar, paired-cell bootstrap, Fisher on pooled counts."""
     pairs = _fetch(con, "SELECT * FROM paired_outcomes WHERE success_a IS NOT NULL AND success_b IS NOT NULL")
@@ -314,6 +361,7 @@ def write_report(sources: Sequence[str], out: Path) -> list[Path]:
                 *route_audit_blocks(con, out),
                 *success_blocks(con, out),
                 *paired_blocks(con, out),
+                *unpaired_blocks(con),
             ]
         finally:
             con.close()
