@@ -82,26 +82,86 @@ def run_eval_command(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def add_import_arguments(p: argparse.ArgumentParser) -> None:
+    """Options of `town import lerobot`."""
+    sub = p.add_subparsers(dest="import_format", required=True, parser_class=type(p))
+    lr = sub.add_parser("lerobot", help="a LeRobot dataset (v2.1 or v3.0) on disk -> a town trace")
+    lr.add_argument("dataset", help="the dataset's root folder (holding meta/info.json)")
+    lr.add_argument("--out", required=True, help="trace file to write (.mcap)")
+    lr.add_argument("--routes", default=None, help="route trace of the deployed gate (episodes match by input_id)")
+    lr.add_argument("--policy", default=None, help="policy id of the logged episodes (without --routes)")
+    lr.add_argument("--policy-sha256", default=None, help="its parameter SHA-256 (without --routes)")
+    lr.add_argument("--method", default=None,
+                    help="import only episodes whose logged method is this (and re-resolve with it)")  # fmt: skip
+    lr.add_argument("--profile", default="strict", help="profile for re-resolved routes (default: strict)")
+    lr.add_argument("--renderer", default="pi05", help="renderer for re-resolved routes (default: pi05)")
+    lr.add_argument("--memory", default=None, help="memory for re-resolved routes (default: embedded)")
+    lr.add_argument("--force", action="store_true", help="overwrite --out if it exists")
+
+
+def run_import_command(args: argparse.Namespace) -> int:
+    """`town import lerobot`: one line of counts, and one per prompt-hash mismatch."""
+    from replay.lerobot.importer import import_lerobot
+    from town_core.config import TownConfig
+
+    config = TownConfig(method=args.method or "town", profile=args.profile, renderer=args.renderer, memory=args.memory)
+    root = Path(args.dataset)
+    if not root.is_dir():
+        raise UsageError(f"{root}: no such dataset folder")
+    routes = Path(args.routes) if args.routes else None
+    result = import_lerobot(root, Path(args.out), routes=routes, config=None if routes else config,
+                            policy_id=args.policy, policy_sha256=args.policy_sha256, force=args.force,
+                            method=args.method)  # fmt: skip
+    skipped = f", {result.skipped} of other methods skipped" if result.skipped else ""
+    print(f"imported {result.episodes} episodes, {result.steps} steps -> {result.out} "
+          f"({result.matched} routes matched, {result.re_resolved} re-resolved{skipped})")  # fmt: skip
+    for line in result.prompt_mismatches:
+        print(f"  prompt hash differs from its route: {line}")
+    return EXIT_OK
+
+
 def add_replay_arguments(p: argparse.ArgumentParser) -> None:
     """Options of `town replay`."""
     p.add_argument("traces", nargs="+", help="trace files or folders")
     p.add_argument("--episode", action="append", default=None, metavar="ID",
                    help="replay only this episode id (repeatable)")  # fmt: skip
     p.add_argument("--json", default=None, help="also write the results as JSON to this file")
+    p.add_argument("--model", default=None, help="logged episodes: MJCF of the arm (default: piper-control's PiPER)")
+    p.add_argument("--joint-tolerance", type=float, default=1e-4,
+                   help="logged episodes: largest joint difference counted identical (default: 1e-4)")  # fmt: skip
+    p.add_argument("--plots", default=None, help="logged episodes: folder for end-effector path plots")
+    p.add_argument("--policy", default=None, metavar="MODULE:ATTR",
+                   help="logged episodes: a deterministic policy re-inferring each action from its observation")
+    p.add_argument("--action-tolerance", type=float, default=1e-6,
+                   help="with --policy: largest action difference counted identical (default 1e-6)")
 
 
 def run_replay_command(args: argparse.Namespace) -> int:
     """`town replay`: one line per episode, then the exit code of the worst outcome."""
+    from replay.logged import LoggedOptions, load_policy
     from replay.replayer import replay_file
     from verifier.cli import trace_files
 
     files = trace_files(args.traces)
+    if not args.joint_tolerance >= 0:
+        raise UsageError(f"--joint-tolerance must be a non-negative number, got {args.joint_tolerance}")
+    if args.model is not None and not Path(args.model).is_file():
+        raise UsageError(f"--model {args.model}: no such file")
+    if args.plots is not None:
+        Path(args.plots).mkdir(parents=True, exist_ok=True)
+    if not args.action_tolerance >= 0:
+        raise UsageError(f"--action-tolerance must be a non-negative number, got {args.action_tolerance}")
+    policy = load_policy(args.policy) if args.policy else None
+    options = LoggedOptions(model_path=args.model, joint_tolerance=args.joint_tolerance, plot_dir=args.plots,
+                            policy=policy, action_tolerance=args.action_tolerance)  # fmt: skip
     results, damaged = [], []
     for path in files:
         try:
-            for r in replay_file(path, episode_ids=args.episode):
+            for r in replay_file(path, episode_ids=args.episode, logged=options):
                 results.append(r)
                 print(f"{r.file}  {r.episode_id}  {r.describe()}  ({r.seconds:.2f} s)")
+                for line in r.details:
+                    print(f"    {line}")
         except TraceError as err:
             damaged.append(f"{path}: {err}")
             print(f"{path}: cannot read further: {err}", file=sys.stderr)
@@ -113,7 +173,7 @@ def run_replay_command(args: argparse.Namespace) -> int:
           f"{counts['unreplayable']} unreplayable{tail}")  # fmt: skip
     if args.json:
         rows = [{"file": r.file, "episode_id": r.episode_id, "status": r.status, "steps": r.steps,
-                 "seconds": r.seconds, "reason": r.reason,
+                 "seconds": r.seconds, "reason": r.reason, "details": list(r.details),
                  "divergence": None if r.divergence is None else vars(r.divergence)} for r in results]  # fmt: skip
         blob = json.dumps({"episodes": rows, "damaged": damaged}, indent=2)
         Path(args.json).write_text(blob + "\n", encoding="utf-8")
@@ -122,4 +182,12 @@ def run_replay_command(args: argparse.Namespace) -> int:
     return EXIT_VIOLATION if counts["diverged"] else EXIT_OK
 
 
-__all__ = ["EXIT_USAGE", "add_eval_arguments", "add_replay_arguments", "run_eval_command", "run_replay_command"]
+__all__ = [
+    "EXIT_USAGE",
+    "add_eval_arguments",
+    "add_import_arguments",
+    "add_replay_arguments",
+    "run_eval_command",
+    "run_import_command",
+    "run_replay_command",
+]

@@ -10,6 +10,7 @@ spikes, joint and end-effector errors, and (optionally) a plot of the end-effect
 
 from __future__ import annotations
 
+import importlib
 import re
 import time
 from dataclasses import dataclass
@@ -18,8 +19,10 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from schema.errors import UsageError
 from schema.hashing import sha256_bytes
-from schema.records import Episode, Route, Step
+from schema.records import Episode, Route, RunHeader, Step
+from town_core.policy import FrozenPolicy
 
 if TYPE_CHECKING:
     from replay.piper import PiperModel
@@ -36,6 +39,59 @@ class LoggedOptions:
     joint_tolerance: float = 1e-4
     # Folder for end-effector path plots; None writes none.
     plot_dir: str | None = None
+    # A deterministic policy to re-infer every logged action from its logged observation, or None.
+    policy: FrozenPolicy | None = None
+    # Largest |logged - re-inferred| action difference still counted identical (datasets store float32).
+    action_tolerance: float = 1e-6
+
+
+def load_policy(spec: str) -> FrozenPolicy:
+    """The policy `module:attribute` names: a policy object, or a class or factory called without arguments."""
+    module_name, _, attribute = spec.partition(":")
+    if not module_name or not attribute:
+        raise UsageError(f"--policy {spec!r}: expected MODULE:ATTRIBUTE, e.g. my_robot.policies:make_policy")
+    try:
+        target = getattr(importlib.import_module(module_name), attribute)
+    except ImportError as err:
+        raise UsageError(f"--policy {spec!r}: cannot import {module_name}: {err}") from None
+    except AttributeError:
+        raise UsageError(f"--policy {spec!r}: {module_name} has no attribute {attribute!r}") from None
+    # A class passes the protocol's attribute check too: instantiate classes and factories.
+    policy = target() if isinstance(target, type) or not isinstance(target, FrozenPolicy) else target
+    if not isinstance(policy, FrozenPolicy):
+        raise UsageError(f"--policy {spec!r}: not a frozen policy (needs policy_id, parameter_sha256, infer, reset)")
+    return policy
+
+
+def reinfer(route: Route, logged: list[Step], header: RunHeader, options: LoggedOptions) -> Divergence | None:
+    """The first logged action the supplied policy does not reproduce from its logged observation.
+
+    The policy sees what a LeRobot policy sees: `observation.state` (the logged joint state),
+    `timestamp` and `frame_index`, under the route's resolved prompt. It must be the policy the
+    header names (id and parameter hash), else the episode cannot be re-inferred here.
+    """
+    from replay.replayer import Divergence
+
+    policy = options.policy
+    assert policy is not None
+    named = header.policy
+    if named is None or (policy.policy_id, policy.parameter_sha256) != (named.policy_id, named.parameter_sha256):
+        said = "no policy" if named is None else f"{named.policy_id} ({named.parameter_sha256[:12]}...)"
+        raise ValueError(f"the supplied policy {policy.policy_id} ({policy.parameter_sha256[:12]}...) is not the "
+                         f"logged one: the header names {said}")  # fmt: skip
+    policy.reset()
+    for step in logged:
+        observation = {"observation.state": np.asarray(step.proprio, dtype=np.float32),
+                       "timestamp": step.timestamp, "frame_index": step.t}  # fmt: skip
+        action = np.asarray(policy.infer(observation, route.resolved_prompt), dtype=np.float64)
+        wanted = np.asarray(step.action, dtype=np.float64)
+        if action.shape != wanted.shape:
+            return Divergence(step.t, "action", f"re-inferred {action.size} values, logged {wanted.size}")
+        gap = float(np.max(np.abs(action - wanted))) if action.size else 0.0
+        if not gap <= options.action_tolerance:
+            i = int(np.argmax(np.abs(action - wanted)))
+            return Divergence(step.t, "action", f"action[{i}] logged {wanted[i]!r}, re-inferred {action[i]!r}", gap)
+    return None
 
 
 def is_logged(episode: Episode) -> bool:
@@ -43,8 +99,8 @@ def is_logged(episode: Episode) -> bool:
     return episode.backend == "lerobot" or episode.backend.startswith("lerobot:")
 
 
-def replay_logged(route: Route, episode: Episode, logged: list[Step], piper: PiperModel,
-                  options: LoggedOptions) -> tuple[Divergence | None, list[str], float]:  # fmt: skip
+def replay_logged(route: Route, episode: Episode, logged: list[Step], piper: PiperModel, options: LoggedOptions,
+                  header: RunHeader) -> tuple[Divergence | None, list[str], float]:  # fmt: skip
     """(first divergence or None, report lines, seconds) of one logged episode."""
     from replay.piper import plot_ee_path
     from replay.piper import replay_logged as replay_commands
@@ -59,6 +115,10 @@ def replay_logged(route: Route, episode: Episode, logged: list[Step], piper: Pip
             return Divergence(step.t, "state", "the logged state does not hash to its state_sha256"), [], 0.0
     if not logged:
         return None, ["no steps"], time.perf_counter() - start
+    if options.policy is not None:
+        inferred = reinfer(route, logged, header, options)
+        if inferred is not None:
+            return inferred, [], time.perf_counter() - start
     fps = episode.backend_config.get("fps")
     if not isinstance(fps, int | float) or isinstance(fps, bool) or fps <= 0:
         return Divergence(-1, "backend_config", f"fps is {fps!r}, not a positive number"), [], 0.0
@@ -84,6 +144,8 @@ def replay_logged(route: Route, episode: Episode, logged: list[Step], piper: Pip
         name = re.sub(r"[^A-Za-z0-9_.-]+", "_", episode.episode_id) + "_ee_path.png"
         path = plot_ee_path(piper, states, replayed, Path(options.plot_dir) / name, f"episode {episode.episode_id}")
         lines.append(f"end-effector path: {path}")
+    if options.policy is not None:
+        lines.append(f"every action re-inferred by {options.policy.policy_id} within {options.action_tolerance:g}")
     divergence = None
     if report.first_divergent_step is not None:
         divergence = Divergence(report.first_divergent_step, "state", report.divergent_quantity or "joint state",

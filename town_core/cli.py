@@ -69,9 +69,10 @@ def build_parser() -> argparse.ArgumentParser:
 
     # The CLI is the composition root: `replay` depends on `town_core`, not the other way round,
     # so its commands are imported here, lazily, like the verifier's.
-    from replay.cli import add_eval_arguments, add_replay_arguments
+    from replay.cli import add_eval_arguments, add_import_arguments, add_replay_arguments
 
     add_eval_arguments(sub.add_parser("eval", help="paired simulated evaluation on the embedded MuJoCo tabletop"))
+    add_import_arguments(sub.add_parser("import", help="import logged episodes (LeRobot datasets) into a trace"))
     add_replay_arguments(sub.add_parser("replay", help="re-execute recorded episodes and report where they diverge"))
 
     demo = sub.add_parser(
@@ -183,6 +184,12 @@ def cmd_eval(args: argparse.Namespace) -> int:
     return run_eval_command(args)
 
 
+def cmd_import(args: argparse.Namespace) -> int:
+    from replay.cli import run_import_command
+
+    return run_import_command(args)
+
+
 def cmd_replay(args: argparse.Namespace) -> int:
     from replay.cli import run_replay_command
 
@@ -192,6 +199,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
 COMMANDS = {
     "eval": cmd_eval,
     "replay": cmd_replay,
+    "import": cmd_import,
     "route": cmd_route,
     "verify": cmd_verify,
     "db": cmd_db,
