@@ -132,7 +132,9 @@ def replay_file(path: str | Path, *, episode_ids: Sequence[str] | None = None,
             episode_steps = steps.pop(record.episode_id, [])
             route = routes.get(record.route_id)
             if is_logged(record):
-                yield _replay_logged_episode(name, route, record, episode_steps, logged or LoggedOptions(), arms)
+                assert ctx is not None
+                yield _replay_logged_episode(name, ctx.header, route, record, episode_steps, logged or LoggedOptions(),
+                                             arms)  # fmt: skip
             else:
                 yield _replay_episode(name, ctx, route, record, episode_steps)
 
@@ -176,7 +178,7 @@ def _replay_episode(file: str, ctx: _Context, route: Route | None, episode: Epis
     return result("identical" if divergence is None else "diverged", divergence, n=n)
 
 
-def _replay_logged_episode(file: str, route: Route | None, episode: Episode, logged: list[Step],
+def _replay_logged_episode(file: str, header: RunHeader, route: Route | None, episode: Episode, logged: list[Step],
                            options: LoggedOptions, arms: dict[str, PiperModel]) -> EpisodeReplay:  # fmt: skip
     from replay.piper import load_piper_model
 
@@ -187,7 +189,11 @@ def _replay_logged_episode(file: str, route: Route | None, episode: Episode, log
     key = options.model_path or ""
     if key not in arms:
         arms[key] = load_piper_model(options.model_path)
-    divergence, lines, _ = replay_logged(route, episode, logged, arms[key], options)
+    try:
+        divergence, lines, _ = replay_logged(route, episode, logged, arms[key], options, header)
+    except ValueError as why:  # the supplied policy is not the logged one
+        return EpisodeReplay(file, episode.episode_id, "unreplayable", 0, time.perf_counter() - start,
+                             reason=str(why))  # fmt: skip
     if divergence is None and len(logged) != episode.steps:
         said = f"episode record says {episode.steps} steps, {len(logged)} logged"
         divergence = Divergence(len(logged), "steps", said)
