@@ -1,6 +1,6 @@
 """Logged PiPER episodes: import rows/s and replay time per episode for a 100 x 600 dataset.
 
-    python bench/lerobot.py [--episodes 100] [--frames 600] [--out bench/out/lerobot]
+    python bench/logged_episodes.py [--episodes 100] [--frames 600] [--out bench/out/lerobot]
 
 1. write a v2.1 dataset with lerobot 0.3.2's own writer: scripted PiPER motions whose states are
    simulated on the PiPER model (setup, timed apart);
