@@ -119,3 +119,27 @@ def test_bad_policy_specs_are_usage_errors(imported: Path, capsys: pytest.Captur
                                            message: str) -> None:  # fmt: skip
     assert main(["replay", str(imported), "--policy", spec]) == 3
     assert message in capsys.readouterr().err
+
+
+def test_import_cli_errors_are_one_line_with_their_exit_code(tmp_path: Path,
+                                                             capsys: pytest.CaptureFixture[str]) -> None:  # fmt: skip
+    import shutil
+
+    broken = tmp_path / "broken"
+    shutil.copytree(FIXTURE, broken)
+    (broken / "meta/info.json").unlink()
+    out = tmp_path / "t.mcap"
+    cases = [
+        (["import", "lerobot", str(tmp_path / "nothing"), "--out", str(out), *POLICY], 3, "no such dataset folder"),
+        (["import", "lerobot", str(broken), "--out", str(out), *POLICY], 2, "meta/info.json"),
+        (["import", "lerobot", str(FIXTURE), "--out", str(out)], 3, "pass --policy and --policy-sha256"),
+        (["import", "lerobot", str(FIXTURE), "--out", str(out), *POLICY, "--method", "teleop"], 3,
+         "unknown method 'teleop'"),
+        (["import", "lerobot", str(FIXTURE), "--out", str(out), *POLICY, "--method", "reranked"], 3,
+         "no episode of"),
+    ]
+    for argv, code, message in cases:
+        assert main(argv) == code, argv
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and message in err[0], err
+        assert not out.exists()
