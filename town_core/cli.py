@@ -75,6 +75,10 @@ def build_parser() -> argparse.ArgumentParser:
     add_import_arguments(sub.add_parser("import", help="import logged episodes (LeRobot datasets) into a trace"))
     add_replay_arguments(sub.add_parser("replay", help="re-execute recorded episodes and report where they diverge"))
 
+    from town_core.fuzz import add_fuzz_arguments
+
+    add_fuzz_arguments(sub.add_parser("fuzz", help="property-based fuzzing of the interface as configured"))
+
     demo = sub.add_parser(
         "demo", help="the main job: LIBERO routing audit, paired MuJoCo evaluation, verify, replay, report"
     )
@@ -184,6 +188,12 @@ def cmd_eval(args: argparse.Namespace) -> int:
     return run_eval_command(args)
 
 
+def cmd_fuzz(args: argparse.Namespace) -> int:
+    from town_core.fuzz import run_fuzz_command
+
+    return run_fuzz_command(args)
+
+
 def cmd_import(args: argparse.Namespace) -> int:
     from replay.cli import run_import_command
 
@@ -200,6 +210,7 @@ COMMANDS = {
     "eval": cmd_eval,
     "replay": cmd_replay,
     "import": cmd_import,
+    "fuzz": cmd_fuzz,
     "route": cmd_route,
     "verify": cmd_verify,
     "db": cmd_db,
