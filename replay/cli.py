@@ -37,6 +37,8 @@ def add_eval_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--renderer", default="openvla-oft", help="prompt renderer (default: openvla-oft)")
     p.add_argument("--memory", default=None, help="memory JSON file (default: the embedded LIBERO memory)")
     p.add_argument("--seed", type=int, default=0, help="run seed; every episode's seed derives from it (default: 0)")
+    p.add_argument("--policy", default=None, metavar="MODULE:ATTR",
+                   help="the frozen policy to evaluate (default: the reference policy)")  # fmt: skip
     p.add_argument("--jobs", type=int, default=1, help="worker processes, one trace per method each (default: 1)")
     p.add_argument("--out", required=True, help="folder for the traces and summary.json")
     p.add_argument("--force", action="store_true", help="replace eval traces already in --out")
@@ -55,6 +57,7 @@ def eval_config(args: argparse.Namespace):  # type: ignore[no-untyped-def]
         renderer=args.renderer,
         memory=args.memory,
         seed=args.seed,
+        policy=args.policy,
     )
 
 
@@ -63,6 +66,10 @@ def run_eval_command(args: argparse.Namespace) -> int:
     from replay.evaluate import format_summary, plan, run_eval
 
     config = eval_config(args)
+    if config.policy is not None:
+        from town_core.policy import load_policy
+
+        load_policy(config.policy)  # a bad spec is a usage error here, not in a worker
     if not 1 <= args.jobs <= 64:
         raise UsageError(f"--jobs must be between 1 and 64, got {args.jobs}")
     out = Path(args.out)
@@ -138,8 +145,9 @@ def add_replay_arguments(p: argparse.ArgumentParser) -> None:
 
 def run_replay_command(args: argparse.Namespace) -> int:
     """`town replay`: one line per episode, then the exit code of the worst outcome."""
-    from replay.logged import LoggedOptions, load_policy
+    from replay.logged import LoggedOptions
     from replay.replayer import replay_file
+    from town_core.policy import load_policy
     from verifier.cli import trace_files
 
     files = trace_files(args.traces)

@@ -52,6 +52,8 @@ class EvalConfig:
     seed: int = 0
     # Side of the square camera images.
     image_size: int = 128
+    # MODULE:ATTR of the frozen policy to evaluate; None means the reference policy.
+    policy: str | None = None
 
     def __post_init__(self) -> None:
         from replay.sim.axes import CELL_AXES
@@ -193,9 +195,11 @@ def run_shard(
     from replay.sim.env import TabletopEnv
     from replay.sim.tasks import task_by_name
     from town_core.interface import TownInterface
+    from town_core.policy import FrozenPolicy, load_policy
     from town_core.recording import EpisodeRecorder
 
-    policy = ReferencePolicy(renderer=config.renderer, image_size=config.image_size)
+    policy: FrozenPolicy = (load_policy(config.policy) if config.policy
+                            else ReferencePolicy(renderer=config.renderer, image_size=config.image_size))  # fmt: skip
     recorders = []
     encoder = None
     try:

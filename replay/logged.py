@@ -10,7 +10,6 @@ spikes, joint and end-effector errors, and (optionally) a plot of the end-effect
 
 from __future__ import annotations
 
-import importlib
 import re
 import time
 from dataclasses import dataclass
@@ -19,7 +18,6 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from schema.errors import UsageError
 from schema.hashing import sha256_bytes
 from schema.records import Episode, Route, RunHeader, Step
 from town_core.policy import FrozenPolicy
@@ -43,24 +41,6 @@ class LoggedOptions:
     policy: FrozenPolicy | None = None
     # Largest |logged - re-inferred| action difference still counted identical (datasets store float32).
     action_tolerance: float = 1e-6
-
-
-def load_policy(spec: str) -> FrozenPolicy:
-    """The policy `module:attribute` names: a policy object, or a class or factory called without arguments."""
-    module_name, _, attribute = spec.partition(":")
-    if not module_name or not attribute:
-        raise UsageError(f"--policy {spec!r}: expected MODULE:ATTRIBUTE, e.g. my_robot.policies:make_policy")
-    try:
-        target = getattr(importlib.import_module(module_name), attribute)
-    except ImportError as err:
-        raise UsageError(f"--policy {spec!r}: cannot import {module_name}: {err}") from None
-    except AttributeError:
-        raise UsageError(f"--policy {spec!r}: {module_name} has no attribute {attribute!r}") from None
-    # A class passes the protocol's attribute check too: instantiate classes and factories.
-    policy = target() if isinstance(target, type) or not isinstance(target, FrozenPolicy) else target
-    if not isinstance(policy, FrozenPolicy):
-        raise UsageError(f"--policy {spec!r}: not a frozen policy (needs policy_id, parameter_sha256, infer, reset)")
-    return policy
 
 
 def reinfer(route: Route, logged: list[Step], header: RunHeader, options: LoggedOptions) -> Divergence | None:

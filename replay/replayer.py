@@ -26,10 +26,10 @@ from replay.logged import LoggedOptions, is_logged, replay_logged
 from schema.hashing import sha256_text
 from schema.io import iter_trace
 from schema.records import Episode, Route, RunHeader, Step
+from town_core.policy import FrozenPolicy
 
 if TYPE_CHECKING:
     from replay.piper import PiperModel
-    from replay.policy.reference import ReferencePolicy
     from replay.sim.env import TabletopEnv
 
 Status = Literal["identical", "diverged", "unreplayable"]
@@ -85,16 +85,22 @@ class _Context:
     header: RunHeader
     # Why no episode of this file can be replayed here, if so.
     problem: str | None
-    # Reference policies by image size, each checked against the header's parameter hash.
-    policies: dict[int, ReferencePolicy] = field(default_factory=dict)
+    # A policy the user supplied (replaces the reference policy), checked against the header.
+    supplied: FrozenPolicy | None = None
+    # Policies by image size, each checked against the header's parameter hash.
+    policies: dict[int, FrozenPolicy] = field(default_factory=dict)
 
-    def policy(self, image_size: int) -> ReferencePolicy:
+    def policy(self, image_size: int) -> FrozenPolicy:
         """The header's policy for `image_size` images, or raise _Unreplayable."""
         from replay.policy.reference import ReferencePolicy
 
         if image_size not in self.policies:
             assert self.header.policy is not None
-            policy = ReferencePolicy(renderer=self.header.renderer, image_size=image_size)
+            policy: FrozenPolicy
+            if self.supplied is not None:
+                policy = self.supplied
+            else:
+                policy = ReferencePolicy(renderer=self.header.renderer, image_size=image_size)
             recorded = self.header.policy.parameter_sha256
             if policy.parameter_sha256 != recorded:
                 raise _Unreplayable(f"policy parameter hash differs: recorded {recorded[:12]}..., "
@@ -105,6 +111,7 @@ class _Context:
 
 def replay_file(path: str | Path, *, episode_ids: Sequence[str] | None = None,
                 logged: LoggedOptions | None = None) -> Iterator[EpisodeReplay]:  # fmt: skip
+    # A policy supplied for logged episodes (`logged.policy`) also replays simulated ones.
     """Replay every episode of one trace (or those in `episode_ids`), yielding one result each.
 
     Simulated episodes re-run on the tabletop; logged (imported LeRobot) episodes replay their
@@ -119,7 +126,8 @@ def replay_file(path: str | Path, *, episode_ids: Sequence[str] | None = None,
     arms: dict[str, PiperModel] = {}
     for record in iter_trace(path):
         if isinstance(record, RunHeader):
-            ctx = _Context(record, _problem(record))
+            supplied = logged.policy if logged is not None else None
+            ctx = _Context(record, _problem(record, supplied), supplied)
         elif isinstance(record, Route):
             routes[record.route_id] = record
         elif isinstance(record, Step):
@@ -139,8 +147,8 @@ def replay_file(path: str | Path, *, episode_ids: Sequence[str] | None = None,
                 yield _replay_episode(name, ctx, route, record, episode_steps)
 
 
-def _problem(header: RunHeader) -> str | None:
-    """Why this file's episodes cannot be replayed here, or None."""
+def _problem(header: RunHeader, supplied: FrozenPolicy | None) -> str | None:
+    """Why this file's simulated episodes cannot be replayed here, or None."""
     import mujoco
 
     from replay.policy.reference import POLICY_ID
@@ -149,8 +157,13 @@ def _problem(header: RunHeader) -> str | None:
         return "the run header names no policy"
     if header.mujoco_version != mujoco.__version__:
         return f"recorded with MuJoCo {header.mujoco_version}, this machine has {mujoco.__version__}"
+    if supplied is not None:
+        if supplied.policy_id != header.policy.policy_id:
+            return f"the supplied policy is {supplied.policy_id!r}, the trace's is {header.policy.policy_id!r}"
+        return None
     if header.policy.policy_id != POLICY_ID:
-        return f"policy {header.policy.policy_id!r} is not available here (known: {POLICY_ID})"
+        return (f"policy {header.policy.policy_id!r} is not available here (known: {POLICY_ID}; "
+                "supply it with --policy MODULE:ATTR)")  # fmt: skip
     return None
 
 
@@ -233,7 +246,7 @@ def _environment(ctx: _Context, route: Route | None, episode: Episode) -> Tablet
     return env
 
 
-def _compare(env: TabletopEnv, policy: ReferencePolicy, route: Route, episode: Episode,
+def _compare(env: TabletopEnv, policy: FrozenPolicy, route: Route, episode: Episode,
              logged: list[Step]) -> tuple[Divergence | None, int]:  # fmt: skip
     prompt = route.resolved_prompt
     prompt_hash = sha256_text(prompt)

@@ -8,10 +8,11 @@ episode ends; it never edits actions.
 
 from __future__ import annotations
 
+import importlib
 from collections.abc import Mapping, Sequence
 from typing import Any, Protocol, runtime_checkable
 
-from schema.errors import PromptLockError
+from schema.errors import PromptLockError, UsageError
 from schema.hashing import sha256_text
 
 
@@ -74,3 +75,21 @@ class PromptLockedPolicy:
             raise PromptLockError("no episode is running")
         steps, self._prompt, self._steps = self._steps, None, 0
         return steps
+
+
+def load_policy(spec: str) -> FrozenPolicy:
+    """The policy `module:attribute` names: a policy object, or a class or factory called without arguments."""
+    module_name, _, attribute = spec.partition(":")
+    if not module_name or not attribute:
+        raise UsageError(f"--policy {spec!r}: expected MODULE:ATTRIBUTE, e.g. my_robot.policies:make_policy")
+    try:
+        target = getattr(importlib.import_module(module_name), attribute)
+    except ImportError as err:
+        raise UsageError(f"--policy {spec!r}: cannot import {module_name}: {err}") from None
+    except AttributeError:
+        raise UsageError(f"--policy {spec!r}: {module_name} has no attribute {attribute!r}") from None
+    # A class passes the protocol's attribute check too: instantiate classes and factories.
+    policy = target() if isinstance(target, type) or not isinstance(target, FrozenPolicy) else target
+    if not isinstance(policy, FrozenPolicy):
+        raise UsageError(f"--policy {spec!r}: not a frozen policy (needs policy_id, parameter_sha256, infer, reset)")
+    return policy

@@ -1,4 +1,4 @@
-"""Deterministic policies for the logged-replay tests (importable as `--policy tests.replay.logged_policies:...`)."""
+"""Deterministic policies for the replay tests (importable as `--policy tests.replay.logged_policies:...`)."""
 
 from __future__ import annotations
 
@@ -31,3 +31,17 @@ class OtherPolicy(OffsetPolicy):
     """The same behaviour under another parameter hash: not the logged policy."""
 
     parameter_sha256 = sha256_text("another checkpoint")
+
+
+class HoldStillPolicy:
+    """For the tabletop: commands the gripper's current pose, opening its fingers (a user's own policy)."""
+
+    policy_id = "hold-still"
+    parameter_sha256 = sha256_text("hold-still v1")
+
+    def infer(self, observation: Mapping[str, Any], prompt: str) -> Sequence[float]:
+        x, y, z, yaw, _ = (float(v) for v in observation["proprio"])
+        return (x, y, z + 0.001 * len(prompt) % 0.01, yaw, 0.0)
+
+    def reset(self) -> None:
+        pass

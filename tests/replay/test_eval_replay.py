@@ -178,3 +178,20 @@ def test_main_job_runs_verifies_replays_and_reports(tmp_path: Path, capsys: pyte
     episodes = [e for p in sorted((tmp_path / "traces/eval").glob("*.mcap")) for e in read_trace(p).episodes]
     assert len(episodes) == 4 * 8 * 3  # suites x cells x methods
     assert (tmp_path / "traces/report/report.html").stat().st_size > 0
+
+
+def test_a_users_policy_is_evaluated_and_replayed(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    spec = "tests.replay.logged_policies:HoldStillPolicy"
+    out = tmp_path / "own"
+    argv = ["eval", "--suites", "object", "--axes", "none", "--methods", "base,town", "--policy", spec, "--out", str(out)]
+    assert main(argv) == 0
+    trace = out / "eval-town-s0.mcap"
+    header = read_trace(trace).header
+    assert header.policy is not None and header.policy.policy_id == "hold-still"
+    assert check_file(trace).exit_code == 0
+    capsys.readouterr()
+    assert main(["replay", str(trace), "--policy", spec]) == 0
+    assert main(["replay", str(trace)]) == 2
+    assert "supply it with --policy" in capsys.readouterr().out
+    assert main(["replay", str(trace), "--policy", "tests.replay.logged_policies:OffsetPolicy"]) == 2
+    assert main(["eval", "--out", str(tmp_path / "x"), "--policy", "tests.replay.nothing:P"]) == 3
