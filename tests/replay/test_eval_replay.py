@@ -183,7 +183,8 @@ def test_main_job_runs_verifies_replays_and_reports(tmp_path: Path, capsys: pyte
 def test_a_users_policy_is_evaluated_and_replayed(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     spec = "tests.replay.logged_policies:HoldStillPolicy"
     out = tmp_path / "own"
-    argv = ["eval", "--suites", "object", "--axes", "none", "--methods", "base,town", "--policy", spec, "--out", str(out)]
+    argv = ["eval", "--suites", "object", "--axes", "none", "--methods", "base,town", "--policy", spec,
+            "--out", str(out)]
     assert main(argv) == 0
     trace = out / "eval-town-s0.mcap"
     header = read_trace(trace).header
