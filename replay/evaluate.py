@@ -156,6 +156,10 @@ def run_eval(config: EvalConfig, out: Path, *, jobs: int = 1, force: bool = Fals
     """Run every work item under every method; `jobs` worker processes, one trace per method per worker."""
     items = plan(config)
     jobs = max(1, min(jobs, len(items)))
+    if config.memory is not None:
+        from town_core.memory import load_memory
+
+        load_memory(config.memory)  # a malformed memory fails here, before anything is created
     if out.exists() and not out.is_dir():
         raise UsageError(f"{out} is a file; --out names a folder")
     existing = sorted(out.glob("eval-*.mcap")) if out.is_dir() else []

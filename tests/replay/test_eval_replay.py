@@ -196,3 +196,14 @@ def test_a_users_policy_is_evaluated_and_replayed(tmp_path: Path, capsys: pytest
     assert "supply it with --policy" in capsys.readouterr().out
     assert main(["replay", str(trace), "--policy", "tests.replay.logged_policies:OffsetPolicy"]) == 2
     assert main(["eval", "--out", str(tmp_path / "x"), "--policy", "tests.replay.nothing:P"]) == 3
+
+
+def test_a_malformed_memory_fails_before_anything_is_written(tmp_path: Path,
+                                                             capsys: pytest.CaptureFixture[str]) -> None:  # fmt: skip
+    memory = tmp_path / "memory.json"
+    memory.write_text('{"entries": [', encoding="utf-8")
+    out = tmp_path / "eval"
+    assert main(["eval", "--memory", str(memory), "--suites", "object", "--axes", "none", "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err[-1].startswith("town eval: error: ") and "memory.json" in err[-1]
+    assert not out.exists()
