@@ -32,6 +32,7 @@ from schema.io import RawMessage, iter_trace
 from schema.records import MODEL_BY_KIND, Episode, Route, RunHeader, Step, TraceEnd
 from verifier.properties import CATALOGUE, w1_is_violation, w1_reasons
 from verifier.report import FileReport
+from verifier.route_ids import RouteIds
 
 # A route-level recomputation (R1): reasons a route does not reproduce.
 Recompute = Callable[[Route, RunHeader], list[str]]
@@ -54,6 +55,8 @@ class _State:
     steps: int = 0
     episodes: int = 0
     route_prompts: dict[str, str] = field(default_factory=dict)
+    # Routing-only files: ids seen, in (usually) constant memory.
+    route_ids: RouteIds = field(default_factory=RouteIds)
     open_episodes: dict[str, _Episode] = field(default_factory=dict)
     closed_episodes: set[str] = field(default_factory=set)
     routes_in_episodes: set[str] = field(default_factory=set)
@@ -190,6 +193,8 @@ def _route(state: _State, route: Route, recompute: Recompute | None) -> None:
         if route.route_id in state.route_prompts:
             state.s1(route.route_id, "route_id logged twice")
         state.route_prompts[route.route_id] = route.resolved_prompt_sha256
+    elif state.route_ids.add(route.route_id):
+        state.s1(route.route_id, "route_id logged twice")
 
 
 def _step(state: _State, step: Step) -> None:

@@ -45,12 +45,8 @@ def sources(kind: str) -> tuple[str, ...]:
 
 # Corruptions the verifier does not see (each reported), by kind and the traces where it misses them;
 # strict xfail, so that a fix shows up as XPASS.
-BLIND_SPOTS: dict[str, tuple[tuple[str, ...], str]] = {
-    "duplicate_route_renumbered": (("strict", "paper", "task_prior"),
-                                   "verifier/scan.py checks route_id uniqueness only in files with steps or "
-                                   "episodes (keep_routes): a repeated route with consistent seq and trace_end "
-                                   "counts passes in a routing trace"),
-}  # fmt: skip
+# (None today: the renumbered duplicate route was one until verifier/route_ids.py.)
+BLIND_SPOTS: dict[str, tuple[tuple[str, ...], str]] = {}
 
 
 def _marks(kind: str, source: str) -> list[pytest.MarkDecorator]:
