@@ -26,7 +26,11 @@ import numpy as np
 
 from replay.piper_report import (
     ACCELERATION_LIMIT,
+    GRIPPER_MAX,
+    JOINT_LIMITS,
+    PIPER_JOINTS,
     SPEED_LIMITS,
+    STATE_NAMES,
     LimitViolation,
     Spike,
     limit_violations,
@@ -53,23 +57,8 @@ __all__ = [
     "simulate",
 ]
 
-PIPER_JOINTS = ("joint1", "joint2", "joint3", "joint4", "joint5", "joint6")
 # The two finger slides; the 7-layout's last value is their summed opening.
 FINGER_JOINTS = ("joint7", "joint8")
-# Names of the 7-layout's columns, in order.
-STATE_NAMES = (*PIPER_JOINTS, "gripper")
-GRIPPER_MAX = 0.08  # m: total opening, both fingers at 0.04
-# The ranges of piper-control's MJCF (they match the PiPER datasheet's +-154, 0..195, -175..0, +-106, +-75, +-100 deg);
-# reports use the loaded model's own ranges, which for the default model are these.
-JOINT_LIMITS: dict[str, tuple[float, float]] = {
-    "joint1": (-2.687, 2.687),
-    "joint2": (0.0, 3.4),
-    "joint3": (-3.05, 0.0),
-    "joint4": (-1.85, 1.85),
-    "joint5": (-1.3, 1.3),
-    "joint6": (-1.75, 1.75),
-    "gripper": (0.0, GRIPPER_MAX),
-}
 
 DEFAULT_TIMESTEP = 1 / 480  # s: 16 substeps per 30 Hz frame
 # Position-servo stiffness (N m/rad; N/m for the finger slide). The shoulder and elbow carry the arm, the wrist only

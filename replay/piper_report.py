@@ -12,6 +12,24 @@ from pathlib import Path
 
 import numpy as np
 
+# The 7-layout of a PiPER state or command (joint1..joint6 in rad, then the gripper opening in m),
+# here rather than in replay.piper so that code generating motions needs no mujoco.
+PIPER_JOINTS = ("joint1", "joint2", "joint3", "joint4", "joint5", "joint6")
+# Names of the 7-layout's columns, in order.
+STATE_NAMES = (*PIPER_JOINTS, "gripper")
+GRIPPER_MAX = 0.08  # m: total opening, both fingers at 0.04
+# The ranges of piper-control's MJCF (they match the PiPER datasheet's +-154, 0..195, -175..0, +-106, +-75, +-100 deg);
+# reports use the loaded model's own ranges, which for the default model are these.
+JOINT_LIMITS: dict[str, tuple[float, float]] = {
+    "joint1": (-2.687, 2.687),
+    "joint2": (0.0, 3.4),
+    "joint3": (-3.05, 0.0),
+    "joint4": (-1.85, 1.85),
+    "joint5": (-1.3, 1.3),
+    "joint6": (-1.75, 1.75),
+    "gripper": (0.0, GRIPPER_MAX),
+}
+
 # Joint speed limits (rad/s) from the PiPER datasheet: 180, 195, 180, 225, 225, 225 deg/s. A commanded step faster
 # than this cannot be followed by the arm: its servo lags and the logged state parts from the command.
 SPEED_LIMITS: dict[str, float] = {

@@ -25,22 +25,13 @@ from typing import Any, Literal
 import numpy as np
 import numpy.typing as npt
 
+from replay.piper_report import JOINT_LIMITS, PIPER_JOINTS, STATE_NAMES
+
 FloatArray = npt.NDArray[np.float32]
 StateSource = Literal["tracker", "simulate", "auto"]
 
-PIPER_JOINTS = ("joint1", "joint2", "joint3", "joint4", "joint5", "joint6")
-STATE_NAMES = (*PIPER_JOINTS, "gripper")
-# The PiPER datasheet's ranges (rad; the gripper's total opening in m). `replay.piper.JOINT_LIMITS` says the same;
-# it is not imported, so that generating motions never needs mujoco.
-JOINT_RANGES: dict[str, tuple[float, float]] = {
-    "joint1": (-2.687, 2.687),
-    "joint2": (0.0, 3.4),
-    "joint3": (-3.05, 0.0),
-    "joint4": (-1.85, 1.85),
-    "joint5": (-1.3, 1.3),
-    "joint6": (-1.75, 1.75),
-    "gripper": (0.0, 0.08),
-}
+# The PiPER's 7-layout and ranges, from the mujoco-free half of replay.piper.
+JOINT_RANGES = JOINT_LIMITS
 # Waypoints are drawn from the middle of each range: a scripted motion never grazes a limit.
 WAYPOINT_MARGIN = 0.2
 # The pose every episode starts and ends at (inside the waypoint ranges): hand raised over the table, gripper open.

@@ -15,7 +15,8 @@ import pytest
 from replay.policy.grammar import Plan, find_mentions, normalize, parse_command
 from replay.sim.language import PHRASE_TABLES, REWRITER_VERSION, rewrite, rewriter_fingerprint
 
-LIBERO_PLUS = Path("/work/shared/data/libero")
+# The LIBERO task folder (../shared/data/libero beside the project); the check skips without it.
+LIBERO_PLUS = Path(os.environ.get("TOWN_LIBERO_DIR", "/nonexistent"))
 SEEDS = range(20)
 GROCERIES = ("alphabet soup", "cream cheese", "tomato sauce", "butter", "ketchup", "milk", "orange juice",
              "chocolate pudding", "bbq sauce", "salad dressing")  # fmt: skip
@@ -124,7 +125,7 @@ def _plain(text: str) -> str:
     return " ".join(re.sub(r"[^a-z0-9]+", " ", text.lower().replace("'", "").replace("\u2019", "")).split())
 
 
-@pytest.mark.skipif(not LIBERO_PLUS.is_dir(), reason="LIBERO-Plus language data not present")
+@pytest.mark.skipif(not LIBERO_PLUS.is_dir(), reason="set TOWN_LIBERO_DIR to the LIBERO task folder")
 def test_no_libero_plus_sentence_is_copied() -> None:
     sentences: set[str] = set()
     for path in sorted(LIBERO_PLUS.glob("*.jsonl")):
