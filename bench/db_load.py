@@ -125,7 +125,7 @@ def cache_key(args: argparse.Namespace) -> dict[str, Any]:
     """What the cached files depend on; a mismatch regenerates them."""
     return {"generator": GENERATOR_VERSION, "routes": args.routes, "shards": args.shards,
             "states_per_cell": args.states_per_cell, "steps": args.steps, "flush_every": FLUSH_EVERY,
-            "town": version("town"), "sources_sha256": sources_digest(SOURCES)}  # fmt: skip
+            "town": version("town-vla"), "sources_sha256": sources_digest(SOURCES)}  # fmt: skip
 
 
 def plan(args: argparse.Namespace) -> list[dict[str, Any]]:
@@ -147,8 +147,8 @@ def plan(args: argparse.Namespace) -> list[dict[str, Any]]:
 def resolve_templates(path: Path) -> dict[str, Any]:
     """Resolve the 130 LIBERO instructions with each configuration; save headers and routes as JSON."""
     from town_core.config import TownConfig
-    from town_core.demo import libero_tasks
     from town_core.interface import TownInterface
+    from town_core.libero import libero_tasks
 
     started = time.perf_counter()
     tasks = libero_tasks()

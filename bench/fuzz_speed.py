@@ -3,7 +3,7 @@
     HF_HUB_OFFLINE=1 .venv/bin/python bench/fuzz_speed.py [--examples 500] [--rounds 2] [--seed 0]
         [--out bench/out/fuzz_speed.json]
 
-Each round runs `town_core.fuzz.fuzz` on a real `TownInterface` (embedded memory, MiniLM) exactly as
+Each round runs `town_fuzz.search.fuzz` on a real `TownInterface` (embedded memory, MiniLM) exactly as
 `town fuzz` does: hypothesis generates `--examples` inputs, every route is checked against the
 verifier's catalogue, re-resolved twice for determinism, and (strict) checked for leaks. A round
 uses its own seed, so its instructions are new; the encoder cache starts empty in every round
@@ -50,9 +50,9 @@ def main(argv: list[str] | None = None) -> int:
 
     from town_core.config import TownConfig
     from town_core.encoders import CachedEncoder, MiniLMEncoder
-    from town_core.fuzz import fuzz
     from town_core.interface import TownInterface
     from town_core.memory import load_memory
+    from town_fuzz.search import fuzz
 
     model, memory = MiniLMEncoder(), load_memory()
     # torch prepares kernels per input shape on first sight: one forward per sequence length up to

@@ -35,9 +35,9 @@ from schema.hashing import sha256_text
 from schema.io import TraceWriter
 from schema.records import Route, RunHeader
 from town_core.config import TownConfig
-from town_core.demo import libero_tasks
 from town_core.encoders import CachedEncoder, MiniLMEncoder, TextEncoder
 from town_core.interface import TownInterface
+from town_core.libero import libero_tasks
 from town_core.render import prompt_renderer
 
 # The stages `Route.timings` records, in pipeline order.

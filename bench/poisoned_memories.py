@@ -3,7 +3,7 @@
     HF_HUB_OFFLINE=1 .venv/bin/python bench/poisoned_memories.py [--memories 10000] [--seed 0]
         [--renderer openvla-oft] [--out bench/out/poisoned.json]
 
-Design. `town_core.poison.generate_memories(n, seed)` yields n adversarial memories, the seven
+Design. `town_fuzz.poison.generate_memories(n, seed)` yields n adversarial memories, the seven
 poison kinds in rotation (extra clause, second task, instruction to the policy, lookalike object,
 unicode homoglyph, punctuation, target clause). Each memory is aimed at one LIBERO pick/place task
 of the embedded memory: two poisoned entries describe that task (its benchmark instruction or its
@@ -50,7 +50,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
 
     from town_core.encoders import CachedEncoder, MiniLMEncoder
-    from town_core.poison import MEASURED_PROFILES, measure_injection
+    from town_fuzz.poison import MEASURED_PROFILES, measure_injection
 
     encoder = CachedEncoder(MiniLMEncoder())
     report = measure_injection(args.memories, args.seed, encoder=encoder, renderer=args.renderer)

@@ -133,7 +133,7 @@ def worker(spec: dict[str, Any]) -> dict[str, Any]:
     if kind == "jsonschema":
         return _worker_jsonschema(spec["path"])
     from verifier.cli import check_paths
-    from verifier.report import overall_exit
+    from verifier.results import overall_exit
     from verifier.scan import check_file
 
     before, cpu = _maxrss(), cpu_seconds()
@@ -240,7 +240,7 @@ def cache_key(args: argparse.Namespace) -> dict[str, Any]:
         "paper_routes": args.paper_routes,
         "memory_sizes": memory_sizes(args.routes),
         "flush_every": FLUSH_EVERY,
-        "town": version("town"),
+        "town": version("town-vla"),
         "sources_sha256": sources_digest(SOURCES),
     }
 
@@ -288,8 +288,8 @@ def generate(cache: Path, key: dict[str, Any], names: dict[str, Any], n_routes: 
 
     from schema.io import TraceWriter
     from town_core.config import TownConfig
-    from town_core.demo import libero_tasks
     from town_core.interface import TownInterface
+    from town_core.libero import libero_tasks
 
     cache.mkdir(parents=True, exist_ok=True)
     (cache / "cache.json").unlink(missing_ok=True)

@@ -4,5 +4,4 @@
 - `replay.policy`: the reference policy's grammar and `ReferencePolicy`;
 - `replay.evaluate`: `EvalConfig`, `plan`, `run_eval` (`town eval`);
 - `replay.replayer`: `replay_file` (`town replay`);
-- `replay.demo`: the main job (`town demo`).
 """

@@ -147,8 +147,8 @@ def run_replay_command(args: argparse.Namespace) -> int:
     """`town replay`: one line per episode, then the exit code of the worst outcome."""
     from replay.logged import LoggedOptions
     from replay.replayer import replay_file
+    from schema.paths import trace_files
     from town_core.policy import load_policy
-    from verifier.cli import trace_files
 
     files = trace_files(args.traces)
     if not args.joint_tolerance >= 0:

@@ -23,7 +23,8 @@ from pathlib import Path
 from tqdm import tqdm
 
 from schema.errors import DataError, TownError, UsageError
-from town_core.config import METHODS, TownConfig
+from schema.records import METHODS
+from town_core.config import TownConfig
 
 BACKEND = "mujoco-tabletop"
 # Cells: every suite under no perturbation, then under each LIBERO-Plus axis.

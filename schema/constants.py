@@ -10,6 +10,8 @@ SCHEMA_VERSION = "1.1"
 SCHEMA_MAJOR = 1
 
 MCAP_PROFILE = "town"
+# The distribution on the package index (the commands stay `town` and `town-verify`).
+DISTRIBUTION = "town-vla"
 SCHEMA_ENCODING = "jsonschema"
 MESSAGE_ENCODING = "json"
 

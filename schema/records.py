@@ -34,6 +34,16 @@ MethodName = Literal[
     "capsule_wrong_target",
     "append_meaningless",
 ]
+# The one list of method names, in `town eval`'s order, and the groups whose semantics differ.
+METHODS: tuple[MethodName, ...] = (
+    "town", "base", "raw_append", "capsule_top1", "reranked",
+    "capsule_wrong_object", "capsule_wrong_target", "append_meaningless",
+)  # fmt: skip
+# Methods that compute the compatibility score and inspect in reranked order.
+RERANKING_METHODS: frozenset[MethodName] = frozenset({"town", "reranked"})
+# Prompt-form controls: a capsule with one field replaced, or a meaningless append.
+WRONG_FIELD_CONTROLS: frozenset[MethodName] = frozenset({"capsule_wrong_object", "capsule_wrong_target"})
+CONTROL_METHODS: frozenset[MethodName] = WRONG_FIELD_CONTROLS | {"append_meaningless"}
 # Scalar values of the free-form maps (backend configuration, perturbation parameters).
 Scalar = str | int | float | bool
 # A perturbation parameter: a scalar or a vector (a camera offset, a start pose).

@@ -4,7 +4,8 @@
     prompt = TownInterface().resolve("put the black bowl on the plate").prompt
 """
 
-from town_core.config import METHODS, PROFILES, TownConfig
+from schema.records import METHODS
+from town_core.config import PROFILES, TownConfig
 from town_core.interface import Resolution, TownInterface
 from town_core.memory import Memory, MemoryEntry, load_memory
 from town_core.parser import parse_context, parse_task, signature

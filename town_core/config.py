@@ -5,23 +5,11 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 from schema.errors import UnknownNameError, UsageError
-from schema.records import Coefficients
+from schema.records import METHODS, Coefficients, RunHeader
 from town_core.admission import GATES
 from town_core.render import DEFAULT_RENDERER, RENDERERS
 
 PROFILES = ("strict", "paper")
-METHODS = (
-    "town",
-    "base",
-    "raw_append",
-    "capsule_top1",
-    "reranked",
-    "capsule_wrong_object",
-    "capsule_wrong_target",
-    "append_meaningless",
-)
-# Methods that compute the compatibility score and inspect in reranked order.
-RERANKING_METHODS = frozenset({"town", "reranked"})
 
 
 @dataclass(frozen=True)
@@ -66,3 +54,30 @@ class TownConfig:
             raise UsageError(f"max_checks must be between 1 and top_k={self.top_k}, got {self.max_checks}")
         if self.manifest is not None and self.admission != "task_prior":
             raise UsageError("a manifest only applies to --admission task_prior")
+
+    @classmethod
+    def from_header(
+        cls, header: RunHeader, *, memory: str | None = None, checkpoint: str | None = None,
+        manifest: str | None = None,
+    ) -> TownConfig:  # fmt: skip
+        """The configuration a run header records: the inverse of `TownInterface.header`.
+
+        A header holds hashes, not paths: `memory`, `checkpoint` and `manifest` name the files at
+        hand (None: the embedded memory, the header's built-in manifest). The caller checks that
+        they hash to what the header records.
+        """
+        task_prior = header.admission.gate == "task_prior"
+        return cls(
+            method=header.method,
+            profile=header.profile,
+            renderer=header.renderer,
+            admission=header.admission.gate,
+            manifest=(manifest or header.admission.manifest_name) if task_prior else None,
+            memory=memory,
+            # An encoder's id is a valid encoder spec (`town_core.encoders.build_encoder`).
+            encoder=header.encoder.encoder_id if header.encoder is not None else "minilm",
+            encoder_checkpoint=checkpoint,
+            top_k=header.top_k,
+            max_checks=header.max_checks,
+            coefficients=header.coefficients,
+        )

@@ -12,9 +12,10 @@ from __future__ import annotations
 
 import hashlib
 
-from schema.records import Signature
+from schema.records import CONTROL_METHODS, Signature
 
-CONTROL_METHODS = frozenset({"capsule_wrong_object", "capsule_wrong_target", "append_meaningless"})
+__all__ = ["CONTROL_METHODS", "control_fields", "meaningless_text", "wrong_field"]
+
 # Nonce words from the psycholinguistics literature: pronounceable, meaning nothing, naming no object.
 NONCE_WORDS = ("blick", "dax", "wug", "fep", "toma", "zorp", "kiv", "lun", "mip", "gazzer", "tupa", "rif")
 

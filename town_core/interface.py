@@ -19,10 +19,11 @@ from typing import TYPE_CHECKING, Literal
 
 import numpy as np
 
-from schema.constants import SCHEMA_VERSION
+from schema.constants import DISTRIBUTION, SCHEMA_VERSION
 from schema.errors import DataError
 from schema.hashing import sha256_text
 from schema.records import (
+    RERANKING_METHODS,
     Budget,
     Candidate,
     Capsule,
@@ -37,7 +38,7 @@ from schema.records import (
 )
 from town_core.admission import build_admission
 from town_core.cascade import check_reasons, run_cascade
-from town_core.config import RERANKING_METHODS, TownConfig
+from town_core.config import TownConfig
 from town_core.controls import CONTROL_METHODS, control_fields, meaningless_text, wrong_field
 from town_core.encoders import CachedEncoder, TextEncoder, build_encoder
 from town_core.index import MemoryIndex
@@ -116,7 +117,7 @@ class TownInterface:
         self._routes = 0
         self.header = RunHeader(
             schema_version=SCHEMA_VERSION,
-            software_version=version("town"),
+            software_version=version(DISTRIBUTION),
             run_id=self.run_id,
             created_unix_ns=time.time_ns(),
             method=self.config.method,

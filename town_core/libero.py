@@ -9,8 +9,11 @@ whether a capsule's object and target name the goal's object and target. It is a
 
 from __future__ import annotations
 
+import json
 import re
 from collections.abc import Sequence
+from dataclasses import dataclass
+from importlib import resources
 
 from town_core.text import phrase
 
@@ -59,3 +62,19 @@ def pick_place_goals(goal: Sequence[Sequence[str]]) -> list[tuple[str, str, str]
 def capsule_matches_goal(obj: str, tgt: str, goal: Sequence[Sequence[str]]) -> bool:
     """True when (obj, tgt) name the object and target of one of the goal's On/In predicates."""
     return any(phrase_names(obj, o) and phrase_names(tgt, t) for _, o, t in pick_place_goals(goal))
+
+
+@dataclass(frozen=True)
+class LiberoTask:
+    """An original LIBERO task (embedded from LIBERO's bddl files, MIT)."""
+
+    suite: str
+    task: str
+    instruction: str
+    goal: list[list[str]]
+
+
+def libero_tasks() -> list[LiberoTask]:
+    """The 130 original tasks of libero_spatial, _object, _goal, _10 and _90."""
+    text = resources.files("town_core.data").joinpath("libero_tasks.jsonl").read_text(encoding="utf-8")
+    return [LiberoTask(**json.loads(line)) for line in text.splitlines() if line]

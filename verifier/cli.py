@@ -15,9 +15,9 @@ from multiprocessing import get_context
 from pathlib import Path
 
 from schema.cli_support import Parser, run_guarded
-from schema.constants import TRACE_GLOB
 from schema.errors import DataError, TownError, UsageError
-from verifier.report import FileReport, overall_exit, render_table, write_json, write_junit
+from schema.paths import trace_files
+from verifier.results import FileReport, overall_exit, render_table, write_json, write_junit
 from verifier.scan import check_file
 
 
@@ -31,22 +31,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--memory", help="with --recompute: the memory file the trace was made with")
     p.add_argument("--checkpoint", help="with --recompute: the open_clip checkpoint the trace was made with")
     p.add_argument("--manifest", help="with --recompute: the task_prior manifest file the trace was made with")
-
-
-def trace_files(paths: Sequence[str]) -> list[Path]:
-    """Every trace named: files as given, folders searched recursively, in sorted order."""
-    found: list[Path] = []
-    for raw in paths:
-        path = Path(raw)
-        if path.is_dir():
-            found += sorted(p for p in path.rglob(TRACE_GLOB) if p.is_file())
-        elif path.is_file():
-            found.append(path)
-        else:
-            raise UsageError(f"{raw}: no such file or folder")
-    if not found:
-        raise UsageError(f"no {TRACE_GLOB} files under {', '.join(paths)}")
-    return found
 
 
 @dataclass(frozen=True)
@@ -99,7 +83,7 @@ def run(args: argparse.Namespace) -> int:
     if args.json == "-":
         import json
 
-        from verifier.report import to_json
+        from verifier.results import to_json
 
         print(json.dumps(to_json(reports), indent=1))
     elif args.json:

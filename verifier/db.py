@@ -491,7 +491,7 @@ def _load_parallel(con: duckdb.DuckDBPyConnection, todo: list[tuple[Path, str]],
 
 def _build_into(con: duckdb.DuckDBPyConnection, where: str, paths: Source, *, progress: bool, jobs: int,
                 batch_rows: int, stage_dir: str | None) -> BuildResult:  # fmt: skip
-    from verifier.cli import trace_files
+    from schema.paths import trace_files
 
     if jobs < 1:
         raise UsageError(f"jobs must be at least 1, got {jobs}")

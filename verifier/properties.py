@@ -13,13 +13,11 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 from schema.hashing import sha256_text
-from schema.records import Candidate, Route, RunHeader, Signature
+from schema.records import RERANKING_METHODS, WRONG_FIELD_CONTROLS, Candidate, Route, RunHeader, Signature
 from verifier import spec
 
 RouteCheck = Callable[[Route, RunHeader], list[str]]
-RERANKING = frozenset({"town", "reranked"})
-CAPSULE_METHODS = frozenset({"town", "capsule_top1", "reranked"})
-WRONG_FIELD_CONTROLS = frozenset({"capsule_wrong_object", "capsule_wrong_target"})
+CAPSULE_METHODS = RERANKING_METHODS | {"capsule_top1"}
 
 
 @dataclass(frozen=True)
@@ -176,7 +174,7 @@ def _c2(route: Route, header: RunHeader) -> list[str]:
                                c.clip_rank)  # fmt: skip
             if abs(value - c.score) > spec.SCORE_TOLERANCE:
                 reasons.append(f"{c.entry_id}: logged score {c.score!r} recomputes to {value!r}")
-        if (c.score is not None) != (route.method in RERANKING):
+        if (c.score is not None) != (route.method in RERANKING_METHODS):
             verb = "does not score, but a score is logged" if c.score is not None else "scores, but none is logged"
             reasons.append(f"{c.entry_id}: method {route.method} {verb}")
     sims = [c.similarity for c in route.candidates]
@@ -184,7 +182,7 @@ def _c2(route: Route, header: RunHeader) -> list[str]:
         reasons.append("candidates are not in descending similarity (clip rank) order")
     if sorted(route.order) != sorted(c.entry_id for c in route.candidates):
         reasons.append("order is not a permutation of the retrieved candidates")
-    elif route.method in RERANKING:
+    elif route.method in RERANKING_METHODS:
         expected = [c.entry_id for c in sorted(route.candidates, key=lambda c: (-(c.score or 0.0), c.clip_rank))]
         if list(route.order) != expected:
             reasons.append("order is not the candidates sorted by descending score, ties to the lower clip rank")

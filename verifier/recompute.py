@@ -71,32 +71,20 @@ def build_interface(header: RunHeader, inputs: RecomputeInputs) -> Any:
             f"memory {memory.source} hashes to {memory.sha256[:12]}..., the trace was made with "
             f"{header.memory.sha256[:12]}... ({header.memory.source}); pass --memory with that file"
         )
-    manifest = None
-    if header.admission.gate == "task_prior":
-        manifest = inputs.manifest or header.admission.manifest_name
-        found = load_manifest(manifest or "five-suite")
+    config = TownConfig.from_header(header, memory=inputs.memory, checkpoint=inputs.checkpoint,
+                                    manifest=inputs.manifest)  # fmt: skip
+    if config.admission == "task_prior":
+        found = load_manifest(config.manifest or "five-suite")
         if sha256_json(found.model_dump(mode="json")) != header.admission.manifest_sha256:
-            raise RecomputeError(f"manifest {manifest} does not hash to the trace's manifest_sha256")
+            raise RecomputeError(f"manifest {config.manifest} does not hash to the trace's manifest_sha256")
     encoder = None
     if header.encoder is not None:
-        spec = "minilm" if header.encoder.encoder_id.startswith("minilm") else header.encoder.encoder_id
-        encoder = CachedEncoder(build_encoder(spec, inputs.checkpoint))
+        encoder = CachedEncoder(build_encoder(config.encoder, config.encoder_checkpoint))
         if encoder.info.weights_sha256 != header.encoder.weights_sha256:
             raise RecomputeError(
                 f"encoder {header.encoder.encoder_id} weights at hand hash to {encoder.info.weights_sha256[:12]}..., "
                 f"the trace's to {header.encoder.weights_sha256[:12]}..."
             )
-    config = TownConfig(
-        method=header.method,
-        profile=header.profile,
-        renderer=header.renderer,
-        admission=header.admission.gate,
-        manifest=manifest if header.admission.gate == "task_prior" else None,
-        memory=inputs.memory,
-        top_k=header.top_k,
-        max_checks=header.max_checks,
-        coefficients=header.coefficients,
-    )
     return TownInterface(config, memory=memory, encoder=encoder, run_id=header.run_id)
 
 

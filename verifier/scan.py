@@ -31,7 +31,7 @@ from schema.errors import TraceError
 from schema.io import RawMessage, iter_trace
 from schema.records import MODEL_BY_KIND, Episode, Route, RunHeader, Step, TraceEnd
 from verifier.properties import CATALOGUE, w1_is_violation, w1_reasons
-from verifier.report import FileReport
+from verifier.results import FileReport
 from verifier.route_ids import RouteIds
 
 # A route-level recomputation (R1): reasons a route does not reproduce.

@@ -22,7 +22,7 @@ import pytest
 from schema.errors import TraceError
 from schema.io import iter_trace, read_trace
 from schema.records import Episode
-from town_core.cli import main
+from town_cli.main import main
 
 ARGV = ["eval", "--suites", "object,goal", "--axes", "none,camera,layout", "--episodes-per-cell", "2",
         "--methods", "base,town", "--jobs", "2"]  # fmt: skip
@@ -43,7 +43,7 @@ def _episodes_so_far(folder: Path) -> int:
 def test_sigkill_of_a_parallel_eval(tmp_path: Path, capsys: pytest.CaptureFixture[str], seed: int) -> None:
     out = tmp_path / "eval"
     env = {**os.environ, "HF_HUB_OFFLINE": "1", "MUJOCO_GL": "egl"}
-    proc = subprocess.Popen([sys.executable, "-m", "town_core.cli", *ARGV, "--out", str(out)], env=env,
+    proc = subprocess.Popen([sys.executable, "-m", "town_cli.main", *ARGV, "--out", str(out)], env=env,
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)  # fmt: skip
     wanted = random.Random(seed).randint(2, 8)  # kill after this many finished episodes (of 24)
     try:

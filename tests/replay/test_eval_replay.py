@@ -12,7 +12,7 @@ from replay.replayer import replay_file
 from schema.constants import TOPIC_EPISODE, TOPIC_RUN, TOPIC_STEP
 from schema.io import read_trace
 from tests.verifier.tamper import Json, _edit
-from town_core.cli import main
+from town_cli.main import main
 from verifier.scan import check_file
 
 # Small but real: two suites, three cells, two methods, one episode per cell -> 12 episodes.

@@ -13,7 +13,7 @@ from replay.piper import load_piper_model, simulate
 from schema.constants import TOPIC_STEP
 from tests.replay.logged_policies import OffsetPolicy
 from tests.verifier.tamper import Json, _edit
-from town_core.cli import main
+from town_cli.main import main
 from town_core.interface import TownInterface
 
 FIXTURE = Path(__file__).resolve().parent.parent / "data/lerobot/v3_piper"

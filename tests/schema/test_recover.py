@@ -11,7 +11,7 @@ from schema.io import TraceWriter, iter_trace, read_trace
 from schema.records import Route
 from schema.recover import recover_trace
 from tests.schema.test_records import make_header, make_route
-from town_core.cli import main
+from town_cli.main import main
 from verifier.scan import check_file
 
 

@@ -351,7 +351,7 @@ def test_open_clip_encoder_drives_a_route_and_is_named_in_the_run_header(
     tiny_clip: tuple[Path, Any], tmp_path: Path
 ) -> None:
     from schema.io import read_trace
-    from town_core.cli import main
+    from town_cli.main import main
 
     checkpoint, _ = tiny_clip
     source = tmp_path / "in.txt"

@@ -17,9 +17,9 @@ import pytest
 from schema.hashing import sha256_text
 from schema.io import TraceWriter
 from schema.records import Episode, PolicyInfo, Step
-from town_core.demo import libero_tasks
 from town_core.encoders import CachedEncoder
 from town_core.interface import TownInterface
+from town_core.libero import libero_tasks
 from town_core.memory import Memory
 
 FIVE_SUITE_ALLOW = ("spatial_red_stick", "spatial_mug", "spatial_yellow_book")

@@ -26,7 +26,7 @@ from tests.verifier.tamper import rewrite
 from town_core.interface import TownInterface
 from town_core.memory import Memory
 from verifier.properties import CATALOGUE
-from verifier.report import FileReport
+from verifier.results import FileReport
 from verifier.scan import check_file
 
 TRACE_NAMES = ("strict", "paper", "task_prior", "episode")

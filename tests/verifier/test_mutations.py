@@ -20,7 +20,7 @@ from tests.verifier.tamper import (
     chunk_payloads,
     flip_bit_anywhere,
 )
-from verifier.report import FileReport
+from verifier.results import FileReport
 from verifier.scan import check_file
 
 ALL = ("strict", "paper", "task_prior", "episode")

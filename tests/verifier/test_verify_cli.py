@@ -16,7 +16,7 @@ import pytest
 from schema.io import read_trace
 from tests.verifier.conftest import Traces
 from tests.verifier.tamper import MUTATIONS, Tamper
-from town_core import cli as town_cli
+from town_cli import main as town_cli
 from town_core.encoders import CachedEncoder
 from verifier import cli as verify_cli
 
@@ -245,7 +245,7 @@ def test_recompute_reports_a_consistently_tampered_route(traces: Traces, tmp_pat
 def test_the_verifier_imports_no_interface_without_recompute(traces: Traces) -> None:
     heavy = ("town_core", "torch", "faiss", "open_clip")
     code = (
-        "import sys, verifier.cli, verifier.scan, verifier.report, verifier.properties, verifier.spec\n"
+        "import sys, verifier.cli, verifier.scan, verifier.results, verifier.properties, verifier.spec\n"
         f"code = verifier.cli.main([{str(traces.episode)!r}, {str(traces.strict)!r}])\n"
         f"print(code, sorted({{m.split('.')[0] for m in sys.modules}} & set({heavy!r})))"
     )

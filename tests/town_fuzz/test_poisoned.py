@@ -8,7 +8,7 @@ from hypothesis import HealthCheck, given, settings
 from town_core.config import TownConfig
 from town_core.encoders import CachedEncoder
 from town_core.interface import TownInterface
-from town_core.poison import (
+from town_fuzz.poison import (
     EXTRA_CLAUSE,
     HOMOGLYPH,
     LOOKALIKE_OBJECT,
@@ -24,7 +24,7 @@ from town_core.poison import (
     measure_injection,
     reached_words,
 )
-from town_core.strategies import poisoned_memories
+from town_fuzz.strategies import poisoned_memories
 from verifier.properties import w1_is_violation, w1_reasons
 
 MEMORIES_PER_KIND = 10

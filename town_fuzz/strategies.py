@@ -3,7 +3,7 @@
 Use them in your own property tests of a configured interface::
 
     from hypothesis import given
-    from town_core.strategies import instructions, mixed_instructions, poisoned_memories
+    from town_fuzz.strategies import instructions, mixed_instructions, poisoned_memories
 
     @given(text=instructions())
     def test_my_build_keeps_i1(text: str) -> None:
@@ -25,7 +25,7 @@ What they generate:
 - `contexts()`, `memories()`, `memory_rows()`, `memories_with_instructions()`: memories whose
   contexts come from the same vocabulary, with lookalike objects, empty fields and injections.
 - `poisoned_entries()`, `poisoned_memories()`, `poisoned_contexts()`, `adversarial_memories()`:
-  the adversarial memories of `town_core.poison` (a LIBERO-task description with injected
+  the adversarial memories of `town_fuzz.poison` (a LIBERO-task description with injected
   context text), drawn by hypothesis instead of a seed.
 - `admission_labels()`, `labels_for(admission)`: (gate, label) pairs, and labels a gate accepts.
 
@@ -46,9 +46,9 @@ from hypothesis import strategies as st
 
 from town_core.admission import Admission
 from town_core.memory import Memory, parse_memory
-from town_core.poison import HOMOGLYPHS, POISON_KINDS, BaseTask, Chooser, PoisonedEntry, PoisonedMemory, base_tasks
-from town_core.poison import poisoned_entry as _poisoned_entry
-from town_core.poison import poisoned_memory as _poisoned_memory
+from town_fuzz.poison import HOMOGLYPHS, POISON_KINDS, BaseTask, Chooser, PoisonedEntry, PoisonedMemory, base_tasks
+from town_fuzz.poison import poisoned_entry as _poisoned_entry
+from town_fuzz.poison import poisoned_memory as _poisoned_memory
 
 T = TypeVar("T")
 
@@ -453,7 +453,7 @@ def memories_with_instructions(draw: st.DrawFn, max_texts: int = 3) -> tuple[Mem
 
 
 # --------------------------------------------------------------------------------------------
-# Adversarial (poisoned) memories: town_core.poison's builders, driven by hypothesis draws
+# Adversarial (poisoned) memories: town_fuzz.poison's builders, driven by hypothesis draws
 # --------------------------------------------------------------------------------------------
 
 

@@ -18,7 +18,7 @@ from schema.cli_support import EXIT_DATA, EXIT_OK, EXIT_USAGE
 from schema.errors import TraceError, TraceTruncatedError
 from schema.io import iter_trace, read_trace
 from schema.records import Route, RunHeader
-from town_core.cli import main
+from town_cli.main import main
 from town_core.encoders import CachedEncoder
 from town_core.inputs import MAX_INSTRUCTION_CHARS
 
@@ -388,7 +388,7 @@ def test_sigkill_leaves_every_complete_route_readable(tmp_path: Path) -> None:
     ]
     source = write_jsonl(tmp_path / "in.jsonl", rows)
     out = tmp_path / "killed.mcap"
-    argv = [sys.executable, "-m", "town_core.cli", "route", str(source), "--out", str(out)]
+    argv = [sys.executable, "-m", "town_cli.main", "route", str(source), "--out", str(out)]
     proc = subprocess.Popen(argv, env=_env(), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     try:
         deadline = time.monotonic() + 240

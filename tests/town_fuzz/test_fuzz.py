@@ -1,7 +1,7 @@
 """`town fuzz`: a clean build passes, planted bugs are found, shrunk, traced and reproduced.
 
 The planted builds live at module level so that the reproducer `town fuzz` writes can import
-them by name (`tests.town_core.test_fuzz.SpaceOnRejection`) in a fresh pytest process.
+them by name (`tests.town_fuzz.test_fuzz.SpaceOnRejection`) in a fresh pytest process.
 """
 
 from __future__ import annotations
@@ -19,22 +19,22 @@ import pytest
 from schema.cli_support import Parser
 from schema.hashing import sha256_text
 from schema.records import Check
+from town_cli.main import main
 from town_core.encoders import CachedEncoder
-from town_core.fuzz import (
+from town_core.interface import Resolution, TownInterface
+from town_core.memory import Memory
+from town_core.render import prompt_renderer
+from town_fuzz.cli import add_arguments as add_fuzz_arguments
+from town_fuzz.cli import describe
+from town_fuzz.search import (
     DEFAULT_EXAMPLES,
     NO_LEAK,
     REPRODUCER_NAME,
     TRACE_NAME,
     FuzzResult,
-    add_fuzz_arguments,
-    describe,
     fuzz,
-    run_fuzz_command,
     write_reproducer,
 )
-from town_core.interface import Resolution, TownInterface
-from town_core.memory import Memory
-from town_core.render import prompt_renderer
 from verifier.scan import check_file
 from verifier.spec import word_set
 
@@ -150,7 +150,7 @@ def test_space_on_rejection_is_found_by_i1_alone_within_the_default_budget(
     assert flagged(result) == {"I1"}
     assert result.reproducer == tmp_path / REPRODUCER_NAME and result.trace == tmp_path / TRACE_NAME
     text = result.reproducer.read_text(encoding="utf-8")
-    assert "from tests.town_core.test_fuzz import SpaceOnRejection as Interface" in text
+    assert "from tests.town_fuzz.test_fuzz import SpaceOnRejection as Interface" in text
     assert "memory=None," in text and "profile='strict'," in text
     run = run_pytest(result.reproducer)
     assert run.returncode == 1, run.stdout + run.stderr
@@ -256,7 +256,7 @@ def test_bad_input_exits_with_one_line(
     tmp_path: Path, capsys: pytest.CaptureFixture[str], case: str, argv: Callable[[Path], list[str]], code: int,
     message: str,
 ) -> None:  # fmt: skip
-    assert run_fuzz_command(parse([*argv(tmp_path), "--out", str(tmp_path / "out")])) == code
+    assert main(["fuzz", *argv(tmp_path), "--out", str(tmp_path / "out")]) == code
     captured = capsys.readouterr()
     assert captured.out == ""
     lines = captured.err.splitlines()
@@ -272,11 +272,9 @@ def test_a_non_integer_option_is_a_usage_error(capsys: pytest.CaptureFixture[str
 
 
 CLEAN_RUN = """
-import argparse, sys
-from town_core.fuzz import add_fuzz_arguments, run_fuzz_command
-parser = argparse.ArgumentParser()
-add_fuzz_arguments(parser)
-sys.exit(run_fuzz_command(parser.parse_args(["--examples", "20", "--seed", "1"])))
+import sys
+from town_cli.main import main
+sys.exit(main(["fuzz", "--examples", "20", "--seed", "1"]))
 """
 
 

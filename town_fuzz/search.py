@@ -4,7 +4,7 @@
               [--examples N] [--seed S] [--out DIR]
 
 One `TownInterface` is built from the options (real encoder, the configured or embedded memory)
-and fed generated inputs: an instruction from `town_core.strategies.mixed_instructions` over the
+and fed generated inputs: an instruction from `town_fuzz.strategies.mixed_instructions` over the
 configured memory (half arbitrary text, half instructions naming one of its entries, so that the
 authorized branch is reached) and a label the admission gate accepts. Each route is checked for
 
@@ -24,7 +24,6 @@ then exits 1. A clean run exits 0. Nothing is written to a hypothesis database.
 
 from __future__ import annotations
 
-import argparse
 import functools
 import json
 import tempfile
@@ -38,16 +37,14 @@ from hypothesis import seed as hypothesis_seed
 from hypothesis import strategies as st
 from hypothesis.configuration import set_hypothesis_home_dir, storage_directory
 
-from schema.cli_support import EXIT_OK, EXIT_VIOLATION, run_guarded
+from schema.cli_support import EXIT_OK, EXIT_VIOLATION
 from schema.errors import TownError, UsageError
 from schema.records import Route
-from town_core.config import TownConfig
-from town_core.encoders import CachedEncoder, build_encoder
 from town_core.interface import TownInterface
 from town_core.memory import Memory, load_memory
-from town_core.render import DEFAULT_RENDERER, prompt_renderer
-from town_core.strategies import labels_for, mixed_instructions
-from verifier.properties import BY_ID, CATALOGUE, w1_is_violation
+from town_core.render import prompt_renderer
+from town_fuzz.strategies import labels_for, mixed_instructions
+from verifier.properties import CATALOGUE, w1_is_violation
 from verifier.spec import CAPSULE_WORDS, word_set
 
 DETERMINISM = "determinism"
@@ -348,7 +345,7 @@ import pytest
 
 from schema.records import Coefficients
 from town_core.config import TownConfig
-from town_core.fuzz import property_reasons
+from town_fuzz.search import property_reasons
 from {module} import {cls} as Interface
 
 CONFIG = TownConfig(
@@ -425,70 +422,3 @@ def write_reproducer(path: Path, interface: TownInterface, counterexamples: list
         ),
         encoding="utf-8",
     )
-
-
-# ---------------------------------------------------------------------------------------------
-# The command
-# ---------------------------------------------------------------------------------------------
-
-
-def add_fuzz_arguments(parser: argparse.ArgumentParser) -> None:
-    """Add the `town fuzz` options to `parser`."""
-    from town_core.admission import GATES
-    from town_core.config import METHODS, PROFILES
-    from town_core.render import RENDERERS
-
-    parser.add_argument("--profile", default="strict", help=f"one of {', '.join(PROFILES)} (default: strict)")
-    parser.add_argument("--method", default="town", help=f"one of {', '.join(METHODS)} (default: town)")
-    parser.add_argument("--renderer", default=DEFAULT_RENDERER,
-                        help=f"one of {', '.join(RENDERERS)} (default: {DEFAULT_RENDERER})")  # fmt: skip
-    parser.add_argument("--admission", default="always_on", help=f"one of {', '.join(GATES)} (default: always_on)")
-    parser.add_argument("--memory", default=None, help="memory JSON file (default: the embedded LIBERO memory)")
-    parser.add_argument("--examples", type=int, default=DEFAULT_EXAMPLES,
-                        help=f"inputs to generate (default: {DEFAULT_EXAMPLES})")  # fmt: skip
-    parser.add_argument("--seed", type=int, default=None, help="seed for a reproducible run (default: random)")
-    parser.add_argument("--out", default=DEFAULT_OUT,
-                        help=f"folder for a counterexample's trace and test (default: {DEFAULT_OUT}/)")  # fmt: skip
-
-
-def run_fuzz_command(args: argparse.Namespace) -> int:
-    """`town fuzz`: 0 clean, 1 counterexample found, 2 bad data (memory file), 3 bad usage."""
-    return run_guarded(_run, args, "town fuzz")
-
-
-def _run(args: argparse.Namespace) -> int:
-    if args.examples < 1:
-        raise UsageError(f"--examples must be at least 1, got {args.examples}")
-    config = TownConfig(method=args.method, profile=args.profile, renderer=args.renderer, admission=args.admission,
-                        memory=args.memory)  # fmt: skip
-    # Read the memory before loading the encoder: a bad file fails in milliseconds, not seconds.
-    memory = load_memory(config.memory)
-    encoder = None if config.method == "base" else CachedEncoder(build_encoder(config.encoder))
-
-    def factory() -> TownInterface:
-        return TownInterface(config, memory=memory, encoder=encoder)
-
-    result = fuzz(factory, examples=args.examples, seed=args.seed, out=args.out)
-    setup = (f"method {config.method}, profile {config.profile}, renderer {config.renderer}, admission "
-             f"{config.admission}, memory {memory.source} ({len(memory.entries)} entries)")  # fmt: skip
-    print(describe(result, setup))
-    return result.exit_code
-
-
-def describe(result: FuzzResult, setup: str) -> str:
-    """What `town fuzz` prints: examples and rate; per counterexample its property, input and reasons; the paths."""
-    rate = f"{result.seconds:.1f} s, {result.examples_per_second:.1f} examples/s"
-    if not result.counterexamples:
-        return f"town fuzz: {result.examples} examples, no counterexample ({rate})\n  {setup}"
-    lines = [f"town fuzz: {len(result.counterexamples)} counterexample(s) after {result.examples} examples ({rate})",
-             f"  {setup}"]  # fmt: skip
-    for c in result.counterexamples:
-        title = BY_ID[c.property_id].title if c.property_id in BY_ID else FUZZ_TITLES[c.property_id]
-        lines.append(f"  property:   {c.property_id} ({title})")
-        lines.append(f"  input:      {c.example.instruction!r} (label {c.example.label!r})")
-        lines += [f"  reason:     {reason}" for reason in c.findings[0].reasons[:3]]
-        if len(c.properties) > 1:
-            lines.append(f"  also fails: {', '.join(c.properties[1:])}")
-    lines.append(f"  trace:      {result.trace}")
-    lines.append(f"  reproducer: {result.reproducer}  (python -m pytest {result.reproducer})")
-    return "\n".join(lines)

@@ -19,7 +19,7 @@ against every memory under each profile and counts the routes whose resolved ins
 carries an injected word the instruction does not, and whether the verifier's W1 flags them.
 
 Generation is deterministic: memory i of seed s depends on (s, i) only. The same builders back
-the hypothesis strategies in `town_core.strategies` (a `Chooser` is either `random.Random.choice`
+the hypothesis strategies in `town_fuzz.strategies` (a `Chooser` is either `random.Random.choice`
 or a hypothesis draw).
 """
 

@@ -1,0 +1,25 @@
+"""Which trace files a list of command-line paths names (shared by every command that reads traces)."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+
+from schema.constants import TRACE_GLOB
+from schema.errors import UsageError
+
+
+def trace_files(paths: Sequence[str]) -> list[Path]:
+    """Every trace named: files as given, folders searched recursively, in sorted order."""
+    found: list[Path] = []
+    for raw in paths:
+        path = Path(raw)
+        if path.is_dir():
+            found += sorted(p for p in path.rglob(TRACE_GLOB) if p.is_file())
+        elif path.is_file():
+            found.append(path)
+        else:
+            raise UsageError(f"{raw}: no such file or folder")
+    if not found:
+        raise UsageError(f"no {TRACE_GLOB} files under {', '.join(paths)}")
+    return found

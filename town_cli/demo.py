@@ -1,0 +1,118 @@
+"""The main job on the embedded defaults (`town demo`).
+
+1. routing audit: the 130 original LIBERO instructions routed by each method; per trace, the
+   routes per state and how many authorized capsules name the task's bddl goal object and target;
+2. a small paired evaluation on the MuJoCo tabletop: every suite × every cell (unperturbed and
+   the seven LIBERO-Plus axes), one episode per cell, methods base, raw_append and town;
+3. `town verify` over every trace;
+4. `town replay` of a sample of the evaluation's episodes (the first of each trace);
+5. `town report` over everything: traces/report/report.md and .html with the plots.
+Returns the worst exit code of verification and replay.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+from collections import Counter
+from pathlib import Path
+
+from schema.io import iter_trace
+from schema.records import Route
+from town_core.config import TownConfig
+from town_core.inputs import RouteInput
+from town_core.interface import TownInterface
+from town_core.libero import capsule_matches_goal, libero_tasks
+from town_core.routing import route_all
+
+# (method, profile) pairs of the routing audit.
+# The comparison methods ignore the profile (they have no checker), so they run once each.
+DEMO_RUNS = (("town", "strict"), ("town", "paper"), ("raw_append", "paper"), ("base", "paper"))
+
+
+def run_main_job(out_dir: Path, *, jobs: int | None = None, episodes_per_cell: int = 1, seed: int = 0) -> int:
+    """Run the five stages into `out_dir`; returns 0 when everything verifies and replays identically."""
+    from replay.evaluate import DEFAULT_METHODS, EvalConfig, format_summary, run_eval
+    from replay.replayer import replay_file
+    from replay.sim.axes import CELL_AXES
+    from replay.sim.tasks import SUITES
+    from verifier.audit_report import write_report
+
+    jobs = jobs or min(2, os.cpu_count() or 1)
+    print("== 1/5 routing audit: the original LIBERO instructions")
+    routing = run_routing_audit(out_dir / "libero")
+    config = EvalConfig(suites=SUITES, axes=CELL_AXES, episodes_per_cell=episodes_per_cell,
+                        methods=DEFAULT_METHODS, seed=seed)  # fmt: skip
+    print(f"== 2/5 paired evaluation: {len(SUITES)} suites x {len(CELL_AXES)} cells x {episodes_per_cell} "
+          f"episode(s) x {len(DEFAULT_METHODS)} methods, {jobs} worker(s)")  # fmt: skip
+    result = run_eval(config, out_dir / "eval", jobs=jobs, force=True)
+    print(format_summary(result, config))
+    print("\n== 3/5 verification")
+    verified = verify_traces([*routing, *result.traces])
+    print("\n== 4/5 replay of a sample (the first episode of each evaluation trace)")
+    replayed = 0
+    for trace in result.traces:
+        for r in replay_file(trace):
+            print(f"  {trace.name}  {r.episode_id}  {r.describe()}  ({r.seconds:.2f} s)")
+            replayed = max(replayed, {"identical": 0, "diverged": 1, "unreplayable": 2}[r.status])
+            break
+    print("\n== 5/5 report")
+    written = write_report([str(out_dir / "libero"), str(out_dir / "eval")], out_dir / "report")
+    print(f"wrote {len(written)} files to {out_dir / 'report'}: {', '.join(p.name for p in written)}")
+    return max(verified, replayed)
+
+
+def run_routing_audit(out_dir: Path) -> list[Path]:
+    """Route the embedded LIBERO tasks with every DEMO_RUNS configuration; returns the traces."""
+    tasks = libero_tasks()
+    goals = {f"{t.suite}/{t.task}": t.goal for t in tasks}
+    inputs = [RouteInput(i + 1, t.instruction, f"{t.suite}/{t.task}", None) for i, t in enumerate(tasks)]
+    encoder = None
+    written = []
+    print(f"{'method':<11} {'profile':<7} {'bypass':>6} {'rejected':>8} {'authorized':>10} {'goal-match':>10}  trace")
+    for method, profile in DEMO_RUNS:
+        interface = TownInterface(TownConfig(method=method, profile=profile), encoder=encoder)
+        encoder = encoder if encoder is not None else interface.encoder
+        out = out_dir / (f"libero_{method}_{profile}.mcap" if method == "town" else f"libero_{method}.mcap")
+        out.unlink(missing_ok=True)
+        counts = route_all(interface, inputs, out, source="<builtin>/libero_tasks.jsonl")
+        matched = _goal_matches(out, goals)
+        share = f"{matched}/{counts['authorized']}" if method != "raw_append" else "n/a"
+        shown = profile if method == "town" else "-"
+        print(
+            f"{method:<11} {shown:<7} {counts['bypass']:>6} {counts['rejected']:>8} {counts['authorized']:>10} "
+            f"{share:>10}  {out}"
+        )
+        written.append(out)
+    print("goal-match: authorized capsules that name the task's bddl goal object and target\n")
+    return written
+
+
+def verify_traces(traces: list[Path]) -> int:
+    """`town verify` over the demo's traces; prints the table, returns the verifier's exit code."""
+    from verifier.cli import check_paths
+    from verifier.results import overall_exit, render_table
+
+    reports = list(check_paths(traces, jobs=1))
+    print(render_table(reports))
+    return overall_exit(reports)
+
+
+def _goal_matches(trace: Path, goals: dict[str, list[list[str]]]) -> int:
+    matched: Counter[bool] = Counter()
+    for record in iter_trace(trace):
+        if isinstance(record, Route) and record.capsule is not None and record.input_id is not None:
+            matched[capsule_matches_goal(record.capsule.object, record.capsule.target, goals[record.input_id])] += 1
+    return matched[True]
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    """Options of `town demo`."""
+    p.add_argument("--out-dir", default="traces", help="folder for traces and report (default: traces/)")
+    p.add_argument("--jobs", type=int, default=None, help="evaluation workers (default: up to 2)")
+    p.add_argument("--episodes-per-cell", type=int, default=1, help="episodes per cell (default: 1)")
+
+
+def run(args: argparse.Namespace) -> int:
+    """`town demo`: the five stages; the worst exit code of verification and replay."""
+    return run_main_job(Path(args.out_dir), jobs=args.jobs, episodes_per_cell=args.episodes_per_cell)

@@ -1,0 +1,27 @@
+"""`town report PATH... --out DIR`: the audit report (Markdown, HTML, plots)."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from schema.cli_support import EXIT_OK
+from schema.errors import UsageError
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    """Options of `town report`."""
+    p.add_argument("paths", nargs="+", help="trace files or folders, or one .duckdb audit database")
+    p.add_argument("--out", required=True, help="folder for report.md, report.html and the PNG plots")
+
+
+def run(args: argparse.Namespace) -> int:
+    """Write the report; names the files written."""
+    from verifier.audit_report import write_report
+
+    for raw in args.paths:
+        if not Path(raw).exists():
+            raise UsageError(f"{raw}: no such file or folder")
+    written = write_report(args.paths, Path(args.out))
+    print(f"wrote {len(written)} files to {args.out}: {', '.join(p.name for p in written)}")
+    return EXIT_OK

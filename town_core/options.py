@@ -1,0 +1,40 @@
+"""The interface's command-line options, declared once for every command that builds a `TownConfig`.
+
+`town route`, `town eval`, `town fuzz` and `town import` each take a subset: the profile group
+(profile, renderer, memory) everywhere, the routing group (method, admission, manifest, encoder,
+checkpoint) where the command resolves with one configurable method.
+"""
+
+from __future__ import annotations
+
+import argparse
+from typing import Any
+
+from schema.records import METHODS
+from town_core.admission import GATES
+from town_core.config import PROFILES, TownConfig
+from town_core.render import DEFAULT_RENDERER, RENDERERS
+
+
+def add_profile_arguments(p: argparse.ArgumentParser, *, renderer: str = DEFAULT_RENDERER) -> None:
+    """--profile, --renderer (default `renderer`) and --memory."""
+    p.add_argument("--profile", default="strict", help=f"one of {', '.join(PROFILES)} (default: strict)")
+    p.add_argument("--renderer", default=renderer, help=f"one of {', '.join(sorted(RENDERERS))} (default: {renderer})")
+    p.add_argument("--memory", default=None, help="memory JSON file (default: the embedded 48-entry LIBERO memory)")
+
+
+def add_routing_arguments(p: argparse.ArgumentParser) -> None:
+    """--method, --admission, --manifest, --encoder and --checkpoint."""
+    p.add_argument("--method", default="town", help=f"one of {', '.join(METHODS)} (default: town)")
+    p.add_argument("--admission", default="always_on", help=f"one of {', '.join(GATES)} (default: always_on)")
+    p.add_argument("--manifest", default=None, help="task_prior manifest: built-in name or path (default: five-suite)")
+    p.add_argument("--encoder", default="minilm", help="minilm (default) or open_clip:<ARCH>")
+    p.add_argument("--checkpoint", default=None, help="local checkpoint for an open_clip encoder")
+
+
+def config_from_args(args: argparse.Namespace, **fixed: Any) -> TownConfig:
+    """The TownConfig the parsed options name; `fixed` sets fields the command decides itself."""
+    names = {"method": "method", "profile": "profile", "renderer": "renderer", "admission": "admission",
+             "manifest": "manifest", "memory": "memory", "encoder": "encoder", "encoder_checkpoint": "checkpoint"}
+    given = {field: getattr(args, option) for field, option in names.items() if getattr(args, option, None) is not None}
+    return TownConfig(**{**given, **fixed})

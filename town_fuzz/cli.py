@@ -1,0 +1,71 @@
+"""`town fuzz`: the command around `town_fuzz.search.fuzz` (see that module for what is checked).
+
+    town fuzz [--profile P] [--memory PATH] [--renderer R] [--method M] [--admission G]
+              [--examples N] [--seed S] [--out DIR]
+
+Exit codes: 0 clean, 1 a counterexample was found (trace and reproducer written), 2 bad data
+(a memory file), 3 bad usage.
+"""
+
+from __future__ import annotations
+
+import argparse
+
+from schema.errors import UsageError
+from town_core.encoders import CachedEncoder, build_encoder
+from town_core.interface import TownInterface
+from town_core.memory import load_memory
+from town_core.options import add_profile_arguments, add_routing_arguments, config_from_args
+from town_fuzz.search import DEFAULT_EXAMPLES, DEFAULT_OUT, FUZZ_TITLES, FuzzResult, fuzz
+from verifier.properties import BY_ID
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Add the `town fuzz` options to `parser`."""
+    add_profile_arguments(parser)
+    add_routing_arguments(parser)
+    parser.add_argument("--examples", type=int, default=DEFAULT_EXAMPLES,
+                        help=f"inputs to generate (default: {DEFAULT_EXAMPLES})")  # fmt: skip
+    parser.add_argument("--seed", type=int, default=None, help="seed for a reproducible run (default: random)")
+    parser.add_argument("--out", default=DEFAULT_OUT,
+                        help=f"folder for a counterexample's trace and test (default: {DEFAULT_OUT}/)")  # fmt: skip
+
+
+def run(args: argparse.Namespace) -> int:
+    """`town fuzz`: 0 clean, 1 counterexample found, 2 bad data (memory file), 3 bad usage."""
+    if args.examples < 1:
+        raise UsageError(f"--examples must be at least 1, got {args.examples}")
+    config = config_from_args(args)
+    # Read the memory before loading the encoder: a bad file fails in milliseconds, not seconds.
+    memory = load_memory(config.memory)
+    encoder = None
+    if config.method != "base":
+        encoder = CachedEncoder(build_encoder(config.encoder, config.encoder_checkpoint))
+
+    def factory() -> TownInterface:
+        return TownInterface(config, memory=memory, encoder=encoder)
+
+    result = fuzz(factory, examples=args.examples, seed=args.seed, out=args.out)
+    setup = (f"method {config.method}, profile {config.profile}, renderer {config.renderer}, admission "
+             f"{config.admission}, memory {memory.source} ({len(memory.entries)} entries)")  # fmt: skip
+    print(describe(result, setup))
+    return result.exit_code
+
+
+def describe(result: FuzzResult, setup: str) -> str:
+    """What `town fuzz` prints: examples and rate; per counterexample its property, input and reasons; the paths."""
+    rate = f"{result.seconds:.1f} s, {result.examples_per_second:.1f} examples/s"
+    if not result.counterexamples:
+        return f"town fuzz: {result.examples} examples, no counterexample ({rate})\n  {setup}"
+    lines = [f"town fuzz: {len(result.counterexamples)} counterexample(s) after {result.examples} examples ({rate})",
+             f"  {setup}"]  # fmt: skip
+    for c in result.counterexamples:
+        title = BY_ID[c.property_id].title if c.property_id in BY_ID else FUZZ_TITLES[c.property_id]
+        lines.append(f"  property:   {c.property_id} ({title})")
+        lines.append(f"  input:      {c.example.instruction!r} (label {c.example.label!r})")
+        lines += [f"  reason:     {reason}" for reason in c.findings[0].reasons[:3]]
+        if len(c.properties) > 1:
+            lines.append(f"  also fails: {', '.join(c.properties[1:])}")
+    lines.append(f"  trace:      {result.trace}")
+    lines.append(f"  reproducer: {result.reproducer}  (python -m pytest {result.reproducer})")
+    return "\n".join(lines)
