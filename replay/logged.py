@@ -18,13 +18,13 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from replay.divergence import Divergence
 from schema.hashing import sha256_bytes
 from schema.records import Episode, Route, RunHeader, Step
 from town_core.policy import FrozenPolicy
 
 if TYPE_CHECKING:
     from replay.piper import PiperModel
-    from replay.replayer import Divergence
 
 
 @dataclass(frozen=True)
@@ -50,8 +50,6 @@ def reinfer(route: Route, logged: list[Step], header: RunHeader, options: Logged
     `timestamp` and `frame_index`, under the route's resolved prompt. It must be the policy the
     header names (id and parameter hash), else the episode cannot be re-inferred here.
     """
-    from replay.replayer import Divergence
-
     policy = options.policy
     assert policy is not None
     named = header.policy
@@ -84,7 +82,6 @@ def replay_logged(route: Route, episode: Episode, logged: list[Step], piper: Pip
     """(first divergence or None, report lines, seconds) of one logged episode."""
     from replay.piper import plot_ee_path
     from replay.piper import replay_logged as replay_commands
-    from replay.replayer import Divergence
 
     start = time.perf_counter()
     for step in logged:

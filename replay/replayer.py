@@ -22,6 +22,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Literal
 
+from replay.divergence import Divergence
 from replay.logged import LoggedOptions, is_logged, replay_logged
 from schema.hashing import sha256_text
 from schema.io import iter_trace
@@ -33,20 +34,6 @@ if TYPE_CHECKING:
     from replay.sim.env import TabletopEnv
 
 Status = Literal["identical", "diverged", "unreplayable"]
-
-
-@dataclass(frozen=True)
-class Divergence:
-    """The first place where a replay differs from its trace."""
-
-    # Control step (0-based); -1 for a difference before the first step (initial state).
-    t: int
-    # "prompt", "initial_state", "state", "proprio", "action", "steps" or "success".
-    quantity: str
-    # One line: what was logged, what the replay found.
-    detail: str
-    # Largest absolute difference, for numeric quantities.
-    magnitude: float | None = None
 
 
 @dataclass(frozen=True)

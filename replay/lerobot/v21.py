@@ -10,7 +10,8 @@ from typing import Any
 import numpy as np
 import pyarrow as pa
 
-from replay.lerobot.dataset import (
+from replay.lerobot.episodes import DatasetError, DatasetInfo, EpisodeMeta, LoggedDataset
+from replay.lerobot.format import (
     EPISODE_INDEX,
     FRAME_COLUMNS,
     INFO_PATH,
@@ -23,25 +24,24 @@ from replay.lerobot.dataset import (
     V21_EPISODES_PATH,
     V21_EPISODES_STATS_PATH,
     V21_TASKS_PATH,
-    DatasetError,
-    LoggedDataset,
-    _check_metas,
-    _dataset,
-    _episode,
-    _EpisodeMeta,
-    _extras,
-    _first_line,
-    _format_path,
-    _frames,
-    _Info,
-    _is_int,
-    _parquet_rows,
-    _parquet_schema,
-    _read_table,
-    _rows_by_episode,
-    _short,
-    _vector,
 )
+from replay.lerobot.tables import (
+    assemble_dataset,
+    assemble_episode,
+    check_episode_metas,
+    episode_extras,
+    first_line,
+    format_path,
+    frame_columns,
+    is_int,
+    parquet_rows,
+    parquet_schema,
+    read_table,
+    rows_by_episode,
+    short_repr,
+    vector_column,
+)
+from schema.jsonsafe import loads_bounded
 
 
 def _jsonl(path: Path) -> list[tuple[int, dict[str, Any]]]:
@@ -57,11 +57,12 @@ def _jsonl(path: Path) -> list[tuple[int, dict[str, Any]]]:
         if not line.strip():
             continue
         try:
-            value = json.loads(line)
+            value = loads_bounded(line, where=f"{path}:{number}",
+                                  error=lambda e: DatasetError(e.where, "<json>", e.problem))  # fmt: skip
         except json.JSONDecodeError as err:
             raise DatasetError(f"{path}:{number}", "<json>", f"not valid JSON at column {err.colno}") from err
         if not isinstance(value, dict):
-            raise DatasetError(f"{path}:{number}", "<json>", f"expected an object, found {_short(value)}")
+            raise DatasetError(f"{path}:{number}", "<json>", f"expected an object, found {short_repr(value)}")
         entries.append((number, value))
     return entries
 
@@ -72,15 +73,15 @@ def _v21_tasks(root: Path) -> dict[int, str]:
     tasks: dict[int, str] = {}
     for number, entry in _jsonl(path):
         index, task = entry.get(TASK_INDEX), entry.get("task")
-        if not _is_int(index) or index in tasks:
-            raise DatasetError(f"{path}:{number}", TASK_INDEX, f"expected a new integer, found {_short(index)}")
+        if not is_int(index) or index in tasks:
+            raise DatasetError(f"{path}:{number}", TASK_INDEX, f"expected a new integer, found {short_repr(index)}")
         if not isinstance(task, str):
-            raise DatasetError(f"{path}:{number}", "task", f"expected a string, found {_short(task)}")
+            raise DatasetError(f"{path}:{number}", "task", f"expected a string, found {short_repr(task)}")
         tasks[index] = task
     return tasks
 
 
-def _v21_episodes(root: Path, info: _Info) -> list[_EpisodeMeta]:
+def _v21_episodes(root: Path, info: DatasetInfo) -> list[EpisodeMeta]:
     """The episodes of `meta/episodes.jsonl`, checked, each with its data file."""
     path = root / V21_EPISODES_PATH
     if not path.is_file() and info.total_episodes == 0:
@@ -89,21 +90,21 @@ def _v21_episodes(root: Path, info: _Info) -> list[_EpisodeMeta]:
     for number, entry in _jsonl(path):
         where = f"{path}:{number}"
         index, length, tasks = entry.get(EPISODE_INDEX), entry.get(LENGTH), entry.get(TASKS, [])
-        if not _is_int(index) or index < 0:
-            raise DatasetError(where, EPISODE_INDEX, f"expected an index >= 0, found {_short(index)}")
-        if not _is_int(length) or length < 1:
-            raise DatasetError(where, LENGTH, f"expected a frame count >= 1, found {_short(length)}")
+        if not is_int(index) or index < 0:
+            raise DatasetError(where, EPISODE_INDEX, f"expected an index >= 0, found {short_repr(index)}")
+        if not is_int(length) or length < 1:
+            raise DatasetError(where, LENGTH, f"expected a frame count >= 1, found {short_repr(length)}")
         if not isinstance(tasks, list) or not all(isinstance(t, str) for t in tasks):
-            raise DatasetError(where, TASKS, f"expected a list of strings, found {_short(tasks)}")
+            raise DatasetError(where, TASKS, f"expected a list of strings, found {short_repr(tasks)}")
         chunk = index // info.chunks_size
-        data = root / _format_path(info, info.data_path, "data_path", episode_chunk=chunk, episode_index=index)
-        metas.append(_EpisodeMeta(index, length, tuple(tasks), _extras(Path(where), f"episode {index}", entry),
-                                  path, data))  # fmt: skip
-    _check_metas(info, metas, path)
+        data = root / format_path(info, info.data_path, "data_path", episode_chunk=chunk, episode_index=index)
+        metas.append(EpisodeMeta(index, length, tuple(tasks), episode_extras(Path(where), f"episode {index}", entry),
+                                 path, data))  # fmt: skip
+    check_episode_metas(info, metas, path)
     return metas
 
 
-def _v21_files(root: Path, info: _Info, metas: list[_EpisodeMeta]) -> None:
+def _v21_files(root: Path, info: DatasetInfo, metas: list[EpisodeMeta]) -> None:
     """Every file lerobot will open is here and readable, and holds what the metadata says (else it would try the
     Hub, or fail with an index error deep inside)."""
     indices = sorted(m.index for m in metas)
@@ -114,18 +115,18 @@ def _v21_files(root: Path, info: _Info, metas: list[_EpisodeMeta]) -> None:
     # lerobot loads the per-episode stats of a v2.1 dataset (it does not need them to read the frames).
     stats_path = root / V21_EPISODES_STATS_PATH
     for number, entry in _jsonl(stats_path):
-        if not _is_int(entry.get(EPISODE_INDEX)) or not isinstance(entry.get("stats"), dict):
+        if not is_int(entry.get(EPISODE_INDEX)) or not isinstance(entry.get("stats"), dict):
             raise DatasetError(f"{stats_path}:{number}", "stats", "expected an episode_index and an object of stats")
     for meta in metas:
-        rows = _parquet_rows(meta.data)
-        _check_frame_schema(meta.data, _parquet_schema(meta.data), info)
+        rows = parquet_rows(meta.data)
+        _check_frame_schema(meta.data, parquet_schema(meta.data), info)
         if rows != meta.length:
             problem = f"episode {meta.index} declares {meta.length} frames, {meta.data} holds {rows}"
             raise DatasetError(str(meta.source), LENGTH, problem)
         for key in info.video_keys:
             chunk = meta.index // info.chunks_size
-            video = root / _format_path(info, info.video_path or "", "video_path", episode_chunk=chunk,
-                                        video_key=key, episode_index=meta.index)  # fmt: skip
+            video = root / format_path(info, info.video_path or "", "video_path", episode_chunk=chunk,
+                                       video_key=key, episode_index=meta.index)  # fmt: skip
             if not video.is_file():
                 raise DatasetError(str(video), "<file>", f"missing: video '{key}' of episode {meta.index}")
     expected = {m.data.resolve() for m in metas}
@@ -134,7 +135,7 @@ def _v21_files(root: Path, info: _Info, metas: list[_EpisodeMeta]) -> None:
             raise DatasetError(str(stray), EPISODE_INDEX, f"a data file of no episode in {V21_EPISODES_PATH}")
 
 
-def _check_frame_schema(path: Path, schema: pa.Schema, info: _Info) -> None:
+def _check_frame_schema(path: Path, schema: pa.Schema, info: DatasetInfo) -> None:
     """The data file has every frame column, state and action of the declared width."""
     for name in FRAME_COLUMNS:
         if name not in schema.names:
@@ -145,10 +146,10 @@ def _check_frame_schema(path: Path, schema: pa.Schema, info: _Info) -> None:
             raise DatasetError(str(path), key, f"rows of {kind.list_size} values, {INFO_PATH} declares shape [{width}]")
 
 
-def _timestamp_problem(info: _Info, metas: list[_EpisodeMeta]) -> DatasetError | None:
+def _timestamp_problem(info: DatasetInfo, metas: list[EpisodeMeta]) -> DatasetError | None:
     """The first frame whose timestamp is not 1/fps after its predecessor's, within lerobot's tolerance."""
     for meta in metas:
-        stamps = _vector(meta.data, _read_table(meta.data, [TIMESTAMP]), TIMESTAMP, np.float64)
+        stamps = vector_column(meta.data, read_table(meta.data, [TIMESTAMP]), TIMESTAMP, np.float64)
         late = np.flatnonzero(np.abs(np.diff(stamps) - 1.0 / info.fps) > LEROBOT_TOLERANCE_S)
         if late.size:
             k = int(late[0]) + 1
@@ -160,7 +161,7 @@ def _timestamp_problem(info: _Info, metas: list[_EpisodeMeta]) -> DatasetError |
     return None
 
 
-def _read_v21(root: Path, info: _Info) -> LoggedDataset:
+def read_v21(root: Path, info: DatasetInfo) -> LoggedDataset:
     """A v2.1 dataset, loaded by lerobot 0.3.2 once the files it opens are known to be sound."""
     tasks = _v21_tasks(root)
     metas = _v21_episodes(root, info)
@@ -179,24 +180,24 @@ def _read_v21(root: Path, info: _Info) -> LoggedDataset:
         found = _timestamp_problem(info, metas)
         if found is not None:
             raise found from err
-        raise DatasetError(str(root / "data"), "<file>", f"lerobot cannot load the frames: {_first_line(err)}") from err
+        raise DatasetError(str(root / "data"), "<file>", f"lerobot cannot load the frames: {first_line(err)}") from err
     except (pa.ArrowException, DatasetGenerationError) as err:
-        raise DatasetError(str(root / "data"), "<file>", f"lerobot cannot load the frames: {_first_line(err)}") from err
+        raise DatasetError(str(root / "data"), "<file>", f"lerobot cannot load the frames: {first_line(err)}") from err
     finally:
         if not quiet:
             enable_progress_bars()
     # What lerobot loaded is authoritative; the checks above only made sure it would load.
     tasks = {int(k): str(v) for k, v in dataset.meta.tasks.items()}
     table = dataset.hf_dataset.with_format("arrow")[:]
-    frames = _frames(root / "data", table, info)
-    rows = _rows_by_episode(frames)
+    frames = frame_columns(root / "data", table, info)
+    rows = rows_by_episode(frames)
     episodes = []
     for meta in metas:
         # lerobot's episode entry is the episodes.jsonl line as written, extra keys included.
         entry = dataset.meta.episodes[meta.index]
-        meta = _EpisodeMeta(meta.index, int(entry[LENGTH]), meta.tasks, _extras(meta.source, f"episode {meta.index}",
-                            entry), meta.source, meta.data)  # fmt: skip
+        extras = episode_extras(meta.source, f"episode {meta.index}", entry)
+        meta = EpisodeMeta(meta.index, int(entry[LENGTH]), meta.tasks, extras, meta.source, meta.data)
         mine = rows.get(meta.index, np.array([], dtype=np.int64))
         # Problems with an episode's frames name its own file, not the folder lerobot loaded.
-        episodes.append(_episode(meta, replace(frames, path=meta.data), mine, tasks, root / V21_TASKS_PATH))
-    return _dataset(root, info, episodes)
+        episodes.append(assemble_episode(meta, replace(frames, path=meta.data), mine, tasks, root / V21_TASKS_PATH))
+    return assemble_dataset(root, info, episodes)

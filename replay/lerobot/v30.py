@@ -7,7 +7,8 @@ from pathlib import Path
 import numpy as np
 import pyarrow as pa
 
-from replay.lerobot.dataset import (
+from replay.lerobot.episodes import DatasetError, DatasetInfo, EpisodeMeta, LoggedDataset
+from replay.lerobot.format import (
     EPISODE_INDEX,
     EXTRAS,
     FRAME_COLUMNS,
@@ -19,29 +20,27 @@ from replay.lerobot.dataset import (
     V3_EPISODES_GLOB,
     V3_TASK_COLUMN,
     V3_TASKS_PATH,
-    DatasetError,
-    LoggedDataset,
-    _check_metas,
-    _dataset,
-    _episode,
-    _EpisodeMeta,
-    _extras,
-    _format_path,
-    _frames,
-    _Info,
-    _is_int,
-    _parquet_schema,
-    _read_table,
-    _rows_by_episode,
-    _short,
-    _vector,
+)
+from replay.lerobot.tables import (
+    assemble_dataset,
+    assemble_episode,
+    check_episode_metas,
+    episode_extras,
+    format_path,
+    frame_columns,
+    is_int,
+    parquet_schema,
+    read_table,
+    rows_by_episode,
+    short_repr,
+    vector_column,
 )
 
 
 def _v3_tasks(root: Path) -> dict[int, str]:
     """task_index -> task of `meta/tasks.parquet`."""
     path = root / V3_TASKS_PATH
-    schema = _parquet_schema(path)
+    schema = parquet_schema(path)
     column = V3_TASK_COLUMN
     if column not in schema.names:
         # pandas stores a DataFrame's index as an ordinary column and names it in its metadata.
@@ -50,8 +49,8 @@ def _v3_tasks(root: Path) -> dict[int, str]:
         if not named:
             raise DatasetError(str(path), V3_TASK_COLUMN, "missing: no task column and no pandas index of tasks")
         column = named[0]
-    table = _read_table(path, [TASK_INDEX, column])
-    indices = _vector(path, table, TASK_INDEX, np.int64).tolist()
+    table = read_table(path, [TASK_INDEX, column])
+    indices = vector_column(path, table, TASK_INDEX, np.int64).tolist()
     names = table.column(column)
     if not pa.types.is_string(names.type) and not pa.types.is_large_string(names.type) or names.null_count:
         raise DatasetError(str(path), V3_TASK_COLUMN, f"expected task strings, found {names.type}")
@@ -63,7 +62,7 @@ def _v3_tasks(root: Path) -> dict[int, str]:
     return tasks
 
 
-def _v3_episodes(root: Path, info: _Info) -> list[_EpisodeMeta]:
+def _v3_episodes(root: Path, info: DatasetInfo) -> list[EpisodeMeta]:
     """The episodes of every `meta/episodes/chunk-*/file-*.parquet`, checked, each with its data file."""
     files = sorted(root.glob(V3_EPISODES_GLOB))
     listing = root / "meta" / "episodes"
@@ -71,48 +70,50 @@ def _v3_episodes(root: Path, info: _Info) -> list[_EpisodeMeta]:
         raise DatasetError(str(listing), "<file>", f"missing: no {V3_EPISODES_GLOB}")
     metas = []
     for path in files:
-        table = _read_table(path, [EPISODE_INDEX, LENGTH, V3_DATA_CHUNK, V3_DATA_FILE], [TASKS, *EXTRAS])
+        table = read_table(path, [EPISODE_INDEX, LENGTH, V3_DATA_CHUNK, V3_DATA_FILE], [TASKS, *EXTRAS])
         columns = {name: table.column(name).to_pylist() for name in table.column_names}
         for row in range(table.num_rows):
             values = {name: column[row] for name, column in columns.items()}
             index, length = values[EPISODE_INDEX], values[LENGTH]
             where = f"row {row}"
-            if not _is_int(index) or index < 0:
-                raise DatasetError(str(path), EPISODE_INDEX, f"{where}: expected an index >= 0, found {_short(index)}")
-            if not _is_int(length) or length < 1:
+            if not is_int(index) or index < 0:
+                raise DatasetError(
+                    str(path), EPISODE_INDEX, f"{where}: expected an index >= 0, found {short_repr(index)}"
+                )
+            if not is_int(length) or length < 1:
                 raise DatasetError(str(path), LENGTH, f"episode {index}: expected a frame count >= 1, found {length}")
             chunk, file = values[V3_DATA_CHUNK], values[V3_DATA_FILE]
-            if not (_is_int(chunk) and _is_int(file)):
+            if not (is_int(chunk) and is_int(file)):
                 raise DatasetError(
                     str(path), V3_DATA_CHUNK, f"episode {index}: expected integers, found {chunk}, {file}"
                 )
             tasks = values.get(TASKS) or []
             if not all(isinstance(t, str) for t in tasks):
-                raise DatasetError(str(path), TASKS, f"episode {index}: expected strings, found {_short(tasks)}")
-            data = root / _format_path(info, info.data_path, "data_path", chunk_index=chunk, file_index=file)
+                raise DatasetError(str(path), TASKS, f"episode {index}: expected strings, found {short_repr(tasks)}")
+            data = root / format_path(info, info.data_path, "data_path", chunk_index=chunk, file_index=file)
             metas.append(
-                _EpisodeMeta(index, length, tuple(tasks), _extras(path, f"episode {index}", values), path, data)
+                EpisodeMeta(index, length, tuple(tasks), episode_extras(path, f"episode {index}", values), path, data)
             )
-    _check_metas(info, metas, listing)
+    check_episode_metas(info, metas, listing)
     return metas
 
 
-def _read_v3(root: Path, info: _Info) -> LoggedDataset:
+def read_v3(root: Path, info: DatasetInfo) -> LoggedDataset:
     """A v3.0 dataset, each data file read once for all the episodes it holds."""
     tasks = _v3_tasks(root)
     metas = _v3_episodes(root, info)
-    by_file: dict[Path, list[_EpisodeMeta]] = {}
+    by_file: dict[Path, list[EpisodeMeta]] = {}
     for meta in metas:
         by_file.setdefault(meta.data, []).append(meta)
     episodes = []
     for path, listed in by_file.items():
-        frames = _frames(path, _read_table(path, FRAME_COLUMNS), info)
-        rows = _rows_by_episode(frames)
+        frames = frame_columns(path, read_table(path, FRAME_COLUMNS), info)
+        rows = rows_by_episode(frames)
         stray = sorted(set(rows) - {m.index for m in listed})
         if stray:
             raise DatasetError(str(path), EPISODE_INDEX, f"frames of episode {stray[0]}, which no episode metadata "
                                "places in this file")  # fmt: skip
         for meta in listed:
-            episodes.append(_episode(meta, frames, rows.get(meta.index, np.array([], dtype=np.int64)), tasks,
-                                     root / V3_TASKS_PATH))  # fmt: skip
-    return _dataset(root, info, episodes)
+            episodes.append(assemble_episode(meta, frames, rows.get(meta.index, np.array([], dtype=np.int64)), tasks,
+                                             root / V3_TASKS_PATH))  # fmt: skip
+    return assemble_dataset(root, info, episodes)

@@ -26,14 +26,8 @@ from typing import Any, Literal
 
 import numpy as np
 
-from replay.policy.grammar import (
-    GRAMMAR_VERSION,
-    ObjectRef,
-    PickPlace,
-    grammar_fingerprint,
-    parse_command,
-    unwrap_prompt,
-)
+from replay.policy.grammar import GRAMMAR_VERSION, grammar_fingerprint, parse_command, unwrap_prompt
+from replay.sim.instructions import ObjectRef, PickPlace
 from replay.sim.perception import NOMINAL_PALETTE, Detection, detect
 from replay.sim.scene import nominal_camera
 from replay.sim.scripted import PARK_POSE, PickPlaceController, Target

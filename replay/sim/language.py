@@ -11,8 +11,9 @@ Every phrase table below was written for this project. LIBERO-Plus publishes no 
 its sentences or distinctive phrases are copied here; the tests check this against the data when it is present.
 The LIBERO originals (MIT) are only ever read as input.
 
-Instructions that the reference grammar does not read as a template (no known task structure) only get the
-structure-free styles: wrappers, prefixes and chatter around the original text.
+The task structure is read with the tabletop's task language (`replay.sim.instructions`). Instructions that are
+not one of its templates (no known task structure) only get the structure-free styles: wrappers, prefixes and chatter
+around the original text.
 """
 
 from __future__ import annotations
@@ -23,7 +24,7 @@ import random
 from collections.abc import Mapping
 from types import MappingProxyType
 
-from replay.policy.grammar import Location, ObjectRef, Plan, normalize, parse_command
+from replay.sim.instructions import Location, ObjectRef, PickPlace, normalize, parse_template
 
 REWRITER_VERSION = "libero-plus-style/1"
 
@@ -218,8 +219,7 @@ def _frame(rng: random.Random, group: str) -> tuple[str, bool]:
     return statement[index - len(imperative)], False
 
 
-def _core(rng: random.Random, plan: Plan) -> tuple[str, bool]:
-    steps = plan.steps
+def _core(rng: random.Random, steps: tuple[PickPlace, ...]) -> tuple[str, bool]:
     common = {"pick": rng.choice(_TABLES["pick"]), "put": rng.choice(_TABLES["put"])}
     if len(steps) == 1:
         step = steps[0]
@@ -296,11 +296,11 @@ def rewrite(instruction: str, seed: int) -> str:
     aside). Instructions without a known task structure are only wrapped (politeness, context, chatter).
     """
     rng = _rng(instruction, seed)
-    plan = parse_command(instruction)
+    steps = parse_template(instruction)
     original = normalize(instruction)
     for _ in range(_ATTEMPTS):
-        if plan is not None and plan.mode == "template":
-            core, imperative = _core(rng, plan)
+        if steps is not None:
+            core, imperative = _core(rng, steps)
         else:
             # Without a template reading, the wording of the task is the only safe carrier of its meaning.
             core, imperative = original, True

@@ -9,19 +9,14 @@ from pathlib import Path
 import pytest
 
 from replay.policy.grammar import (
-    ALIASES,
     GRAMMAR_VERSION,
-    VOCABULARY,
-    Location,
-    ObjectRef,
-    PickPlace,
     Plan,
     find_mentions,
     grammar_fingerprint,
-    normalize,
     parse_command,
     unwrap_prompt,
 )
+from replay.sim.instructions import ALIASES, VOCABULARY, Location, ObjectRef, PickPlace, normalize
 
 LIBERO_TASKS = Path(__file__).resolve().parents[2] / "town_core" / "data" / "libero_tasks.jsonl"
 SUITES = ("libero_spatial", "libero_object", "libero_goal", "libero_10")

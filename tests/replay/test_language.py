@@ -12,7 +12,8 @@ from pathlib import Path
 
 import pytest
 
-from replay.policy.grammar import Plan, find_mentions, normalize, parse_command
+from replay.policy.grammar import Plan, find_mentions, parse_command
+from replay.sim.instructions import normalize
 from replay.sim.language import PHRASE_TABLES, REWRITER_VERSION, rewrite, rewriter_fingerprint
 
 # The LIBERO task folder (../shared/data/libero beside the project); the check skips without it.
