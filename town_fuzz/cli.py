@@ -1,23 +1,33 @@
-"""`town fuzz`: the command around `town_fuzz.search.fuzz` (see that module for what is checked).
+"""`town fuzz`: the command around `town_fuzz.search.fuzz` (`town_fuzz.oracle` says what is checked).
 
     town fuzz [--profile P] [--memory PATH] [--renderer R] [--method M] [--admission G]
               [--examples N] [--seed S] [--out DIR]
 
 Exit codes: 0 clean, 1 a counterexample was found (trace and reproducer written), 2 bad data
-(a memory file), 3 bad usage.
+(a memory file), 3 bad usage (hypothesis not installed included).
+
+hypothesis is an optional extra (`fuzz`): this module imports the search only when the command
+runs, so that without it `town fuzz` is a one-line usage error, not a traceback.
 """
 
 from __future__ import annotations
 
 import argparse
+from typing import TYPE_CHECKING
 
 from schema.errors import UsageError
 from town_core.encoders import CachedEncoder, build_encoder
 from town_core.interface import TownInterface
 from town_core.memory import load_memory
 from town_core.options import add_profile_arguments, add_routing_arguments, config_from_args
-from town_fuzz.search import DEFAULT_EXAMPLES, DEFAULT_OUT, FUZZ_TITLES, FuzzResult, fuzz
+from town_fuzz.oracle import DEFAULT_EXAMPLES, FUZZ_TITLES
+from town_fuzz.reproducer import DEFAULT_OUT, check_outputs
 from verifier.properties import BY_ID
+
+if TYPE_CHECKING:
+    from town_fuzz.search import FuzzResult
+
+INSTALL_HINT = "pip install 'town-vla[fuzz]'"
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -29,13 +39,24 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, default=None, help="seed for a reproducible run (default: random)")
     parser.add_argument("--out", default=DEFAULT_OUT,
                         help=f"folder for a counterexample's trace and test (default: {DEFAULT_OUT}/)")  # fmt: skip
+    parser.add_argument("--force", action="store_true", help="replace an earlier counterexample's files in --out")
 
 
 def run(args: argparse.Namespace) -> int:
     """`town fuzz`: 0 clean, 1 counterexample found, 2 bad data (memory file), 3 bad usage."""
     if args.examples < 1:
         raise UsageError(f"--examples must be at least 1, got {args.examples}")
+    try:
+        from town_fuzz.search import fuzz
+    except ModuleNotFoundError as err:
+        # A missing hypothesis (or part of it: too old an install) is the user's setup; any other
+        # missing module is a bug and keeps its traceback.
+        if (err.name or "").partition(".")[0] != "hypothesis":
+            raise
+        raise UsageError(f"needs hypothesis, which is not installed; install it with: {INSTALL_HINT}") from err
     config = config_from_args(args)
+    # Before the search: a counterexample found after minutes must have somewhere to go.
+    check_outputs(args.out, force=args.force, inputs=(config.memory, config.manifest, config.encoder_checkpoint))
     # Read the memory before loading the encoder: a bad file fails in milliseconds, not seconds.
     memory = load_memory(config.memory)
     encoder = None
@@ -45,7 +66,7 @@ def run(args: argparse.Namespace) -> int:
     def factory() -> TownInterface:
         return TownInterface(config, memory=memory, encoder=encoder)
 
-    result = fuzz(factory, examples=args.examples, seed=args.seed, out=args.out)
+    result = fuzz(factory, examples=args.examples, seed=args.seed, out=args.out, force=args.force)
     setup = (f"method {config.method}, profile {config.profile}, renderer {config.renderer}, admission "
              f"{config.admission}, memory {memory.source} ({len(memory.entries)} entries)")  # fmt: skip
     print(describe(result, setup))

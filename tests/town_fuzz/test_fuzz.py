@@ -26,15 +26,9 @@ from town_core.memory import Memory
 from town_core.render import prompt_renderer
 from town_fuzz.cli import add_arguments as add_fuzz_arguments
 from town_fuzz.cli import describe
-from town_fuzz.search import (
-    DEFAULT_EXAMPLES,
-    NO_LEAK,
-    REPRODUCER_NAME,
-    TRACE_NAME,
-    FuzzResult,
-    fuzz,
-    write_reproducer,
-)
+from town_fuzz.oracle import DEFAULT_EXAMPLES, NO_LEAK
+from town_fuzz.reproducer import REPRODUCER_NAME, TRACE_NAME, write_reproducer
+from town_fuzz.search import FuzzResult, fuzz
 from verifier.scan import check_file
 from verifier.spec import word_set
 
@@ -90,7 +84,8 @@ class LeakyStrict(TownInterface):
             "resolved_instruction": text, "resolved_instruction_sha256": sha256_text(text),
             "resolved_prompt": prompt, "resolved_prompt_sha256": sha256_text(prompt),
         })  # fmt: skip
-        return dataclasses.replace(res, instruction=text, prompt=prompt, prompt_sha256=sha256_text(prompt), route=route)
+        return dataclasses.replace(res, resolved_instruction=text, prompt=prompt, prompt_sha256=sha256_text(prompt),
+                                   route=route)  # fmt: skip
 
 
 class CrashOnBowl(TownInterface):
@@ -124,6 +119,7 @@ def flagged(result: FuzzResult) -> set[str]:
     return {pid for pid, tally in report.tallies.items() if tally.violations}
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("profile", ["strict", "paper"])
 def test_a_clean_run_on_the_real_interface_finds_nothing(
     cached_minilm: CachedEncoder, default_memory: Memory, tmp_path: Path, profile: str
@@ -136,6 +132,7 @@ def test_a_clean_run_on_the_real_interface_finds_nothing(
     assert not out.exists(), "a clean run writes nothing"
 
 
+@pytest.mark.slow
 def test_space_on_rejection_is_found_by_i1_alone_within_the_default_budget(
     cached_minilm: CachedEncoder, default_memory: Memory, tmp_path: Path
 ) -> None:
@@ -151,6 +148,9 @@ def test_space_on_rejection_is_found_by_i1_alone_within_the_default_budget(
     assert result.reproducer == tmp_path / REPRODUCER_NAME and result.trace == tmp_path / TRACE_NAME
     text = result.reproducer.read_text(encoding="utf-8")
     assert "from tests.town_fuzz.test_fuzz import SpaceOnRejection as Interface" in text
+    # The oracle's module, not the search's: a reproducer runs without hypothesis.
+    assert "from town_fuzz.oracle import property_reasons" in text and "town_fuzz.search" not in text
+    assert "where `town_core`, `town_fuzz` and `tests.town_fuzz.test_fuzz` import" in text
     assert "memory=None," in text and "profile='strict'," in text
     run = run_pytest(result.reproducer)
     assert run.returncode == 1, run.stdout + run.stderr
@@ -278,6 +278,7 @@ sys.exit(main(["fuzz", "--examples", "20", "--seed", "1"]))
 """
 
 
+@pytest.mark.slow
 def test_the_command_reports_a_clean_run_and_writes_nothing(tmp_path: Path) -> None:
     """In a fresh process, from an empty folder: no fuzz-out/, no .hypothesis/ (database or constants cache)."""
     run = subprocess.run([sys.executable, "-c", CLEAN_RUN], cwd=tmp_path, capture_output=True, text=True, timeout=600)

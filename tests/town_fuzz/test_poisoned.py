@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import given, settings
 
 from town_core.config import TownConfig
 from town_core.encoders import CachedEncoder
@@ -98,7 +98,7 @@ def test_poisoned_entries_describe_a_libero_task_and_inject_words() -> None:
             assert bool(p.injected_words) == (p.kind != PUNCTUATION), (p.kind, p.entry.context)
 
 
-@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@settings(max_examples=25)
 @given(poisoned=poisoned_memories())
 def test_no_drawn_poisoned_memory_gets_text_past_strict(cached_minilm: CachedEncoder, poisoned: PoisonedMemory) -> None:
     for profile in ("strict", "paper"):
