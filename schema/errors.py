@@ -4,13 +4,33 @@ Every error `town` raises on purpose roots in `TownError`. The tree splits by wh
 `DataError` for bad untrusted input (a trace, a memory file, an input line), `UsageError` for a
 caller's misuse (an unknown renderer name, a missing option). The CLI maps the first branch to
 exit code 2 and the second to exit code 3. Messages always say where (file, line, field).
+
+Every error in the tree pickles with its type, its fields and its message, so a worker process
+can raise it and the parent re-raise it unchanged (`multiprocessing` pickles what workers raise).
 """
 
 from __future__ import annotations
 
+from typing import Any
+
+
+def _restore(cls: type[TownError], args: tuple[Any, ...]) -> TownError:
+    """Unpickle one error: the instance with its message args, without running `__init__`.
+
+    Its fields come back as pickle state (`__dict__`), set after this returns.
+    """
+    err = cls.__new__(cls)
+    err.args = args
+    return err
+
 
 class TownError(Exception):
     """Root of every error the project raises deliberately."""
+
+    def __reduce__(self) -> tuple[Any, ...]:
+        # Exception pickles as cls(*self.args), but our constructors take fields, not the message:
+        # rebuild from the message args and the fields instead, so no subclass needs its own hook.
+        return (_restore, (type(self), self.args), self.__dict__)
 
 
 class DataError(TownError):
@@ -76,3 +96,14 @@ class UnknownNameError(UsageError):
 
 class PromptLockError(UsageError):
     """A policy wrapper was asked to act with a prompt other than the episode's resolved prompt."""
+
+
+class NonFiniteActionError(DataError):
+    """A policy returned NaN or an infinity in an action: bad data from the policy, not the caller's misuse."""
+
+    def __init__(self, episode_id: str, t: int, index: int, value: float) -> None:
+        self.episode_id, self.t, self.index, self.value = episode_id, t, index, value
+        super().__init__(
+            f"episode {episode_id}: step t={t}: field 'action[{index}]': expected a finite number,"
+            f" the policy returned {value}"
+        )

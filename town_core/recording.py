@@ -16,7 +16,8 @@
 frozen policy, through `PromptLockedPolicy`, for the action under that route's prompt and writes
 the step (prompt hash, action, state hash, generator); `finish` writes the episode record. The
 trace's run header names the policy, so `town-verify` checks I2 on it, and it loads into the audit
-database like any other.
+database like any other. When the loop raises, the `with` block aborts the trace instead of closing
+it (as `TraceWriter` does): the crashed run then verifies as truncated (exit 2), never as complete.
 """
 
 from __future__ import annotations
@@ -24,9 +25,10 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping, Sequence
 from pathlib import Path
+from types import TracebackType
 from typing import Any
 
-from schema.errors import UsageError
+from schema.errors import NonFiniteActionError, UsageError
 from schema.records import Episode, Parameter, PolicyInfo, RunHeader, Scalar, Step
 from schema.writer import TraceWriter
 from town_core.interface import Resolution, TownInterface
@@ -57,9 +59,7 @@ class EpisodeRecorder:
         self.backend = backend
         self.locked = PromptLockedPolicy(policy)
         info = PolicyInfo(policy_id=policy.policy_id, parameter_sha256=policy.parameter_sha256)
-        self.header: RunHeader = town.header.model_copy(
-            update={"policy": info, "mujoco_version": mujoco_version, "shard": shard}
-        )
+        self.header: RunHeader = town.trace_header(policy=info, mujoco_version=mujoco_version, shard=shard)
         self.writer = TraceWriter(path, self.header, flush_every=flush_every)
         self._episode: RecordedEpisode | None = None
 
@@ -90,11 +90,18 @@ class EpisodeRecorder:
         """Close the trace (an unfinished episode is left without its episode record, as after a crash)."""
         self.writer.close()
 
+    def abort(self) -> None:
+        """Leave the trace incomplete: flushed, without `TraceEnd`, so that it reads as truncated."""
+        self.writer.abort()
+
     def __enter__(self) -> EpisodeRecorder:
         return self
 
-    def __exit__(self, *exc: object) -> None:
-        self.close()
+    def __exit__(
+        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
+    ) -> None:
+        # The writer's rule: close on a normal exit, abort when the body raised (which re-raises).
+        self.writer.__exit__(exc_type, exc, tb)
 
     def _finished(self) -> None:
         self._episode = None
@@ -124,8 +131,9 @@ class RecordedEpisode:
         if self._done:
             raise UsageError(f"episode {self.episode_id} is finished")
         action = tuple(float(a) for a in self._recorder.locked.act(observation))
-        if not all(math.isfinite(a) for a in action):
-            raise UsageError(f"episode {self.episode_id}: the policy returned a non-finite action at t={self.steps}")
+        for index, value in enumerate(action):
+            if not math.isfinite(value):
+                raise NonFiniteActionError(self.episode_id, self.steps, index, value)
         header = self._recorder.header
         assert header.policy is not None
         self._recorder.writer.write(

@@ -68,11 +68,11 @@ def test_control_routes(make_town: Callable[..., TownInterface], method: str) ->
     assert r.state == "authorized" and r.route.budget.retrievals == 1 and not r.route.checks
     if method == "append_meaningless":
         appended = r.route.appended_text
-        assert appended is not None and r.instruction == f"{text} {appended}"
+        assert appended is not None and r.resolved_instruction == f"{text} {appended}"
         assert len(appended) == len(raw.resolve(text).route.appended_text or "")
     else:
         cap = r.route.capsule
-        assert cap is not None and cap.fields_from == "control" and r.instruction == cap.text
+        assert cap is not None and cap.fields_from == "control" and r.resolved_instruction == cap.text
         changed = cap.object if method == "capsule_wrong_object" else cap.target
         kept = cap.target if method == "capsule_wrong_object" else cap.object
         assert changed not in ("bowl", "plate") and kept in ("bowl", "plate")

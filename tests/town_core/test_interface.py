@@ -32,7 +32,7 @@ RANK_TWO = make_memory(
 def test_paper_example_authorized(make_town: MakeTown, profile: str) -> None:
     result = make_town(profile=profile).resolve(PAPER_BASE)
     assert result.state == "authorized"
-    assert result.instruction == "put the black bowl on the plate"
+    assert result.resolved_instruction == "put the black bowl on the plate"
     assert result.prompt == OFT("put the black bowl on the plate")
     assert result.route.signature_preserved
 
@@ -43,7 +43,7 @@ def test_paper_example_rejected_restores_base_byte_for_byte(make_town: MakeTown,
     result = make_town(memory=CONFLICTING, profile=profile, renderer=renderer).resolve(PAPER_BASE)
     base = prompt_renderer(renderer)(PAPER_BASE)
     assert result.state == "rejected"
-    assert result.instruction == PAPER_BASE
+    assert result.resolved_instruction == PAPER_BASE
     assert result.prompt.encode("utf-8") == base.encode("utf-8")
     assert result.route.base_prompt == base
     assert result.prompt_sha256 == sha256_text(base) == result.route.base_prompt_sha256

@@ -9,9 +9,10 @@ from typing import Any
 import duckdb
 import pytest
 
-from schema.errors import PromptLockError, UsageError
+from schema.errors import DataError, NonFiniteActionError, PromptLockError, UsageError
 from schema.hashing import sha256_text
 from schema.io import read_trace
+from town_cli.main import main
 from town_core.interface import TownInterface
 from town_core.policy import PromptLockedPolicy
 from town_core.recording import EpisodeRecorder
@@ -94,3 +95,38 @@ def test_prompt_lock() -> None:
     assert locked.end_episode() == 1
     with pytest.raises(PromptLockError, match="no episode is running"):
         locked.end_episode()
+
+
+class BadActionPolicy(CountingPolicy):
+    """CountingPolicy, but the action's field 1 is `bad` from step 2 on."""
+
+    def __init__(self, bad: float) -> None:
+        super().__init__()
+        self.bad, self.calls = bad, 0
+
+    def infer(self, observation: Mapping[str, Any], prompt: str) -> Sequence[float]:
+        self.calls += 1
+        x, n = super().infer(observation, prompt)
+        return (x, self.bad if self.calls > 2 else n)
+
+
+@pytest.mark.parametrize("bad", [float("nan"), float("inf"), -float("inf")], ids=["nan", "inf", "-inf"])
+def test_a_non_finite_action_is_bad_data(make_town: Callable[..., TownInterface], tmp_path: Path,
+                                         capsys: pytest.CaptureFixture[str], bad: float) -> None:  # fmt: skip
+    """The policy's NaN or infinity is bad data from the policy (exit 2), not the caller's misuse (3)."""
+    recorder = EpisodeRecorder(make_town(), BadActionPolicy(bad), tmp_path / "t.mcap", backend="user-loop")
+    episode = recorder.start("put the bowl on the plate", episode_id="ep-7")
+    for t in range(2):
+        episode.act({"x": t}, state_sha256=sha256_text(str(t)))
+    with pytest.raises(NonFiniteActionError) as caught:
+        episode.act({"x": 2}, state_sha256=sha256_text("2"))
+    recorder.close()
+    err = caught.value
+    assert isinstance(err, DataError) and not isinstance(err, UsageError)
+    assert (err.episode_id, err.t, err.index, str(err.value)) == ("ep-7", 2, 1, str(bad))
+    assert str(err) == f"episode ep-7: step t=2: field 'action[1]': expected a finite number, the policy returned {bad}"
+    assert episode.steps == 2 and recorder.writer.steps_written == 2  # the bad action is never written
+    capsys.readouterr()
+    # A finished run with the bad episode left open: the verifier names it (I2), the trace is whole.
+    assert main(["verify", str(tmp_path / "t.mcap")]) == 1
+    assert "episode ep-7 has 2 steps but no episode record" in capsys.readouterr().out
