@@ -15,6 +15,7 @@ from pathlib import Path
 
 from schema.cli_support import EXIT_DATA, EXIT_OK, EXIT_USAGE, EXIT_VIOLATION
 from schema.errors import TraceError, UsageError
+from schema.outputs import OutputError, check_file_output, check_folder_output, write_text
 
 
 def _names(text: str) -> tuple[str, ...]:
@@ -41,7 +42,12 @@ def add_eval_arguments(p: argparse.ArgumentParser) -> None:
                    help="the frozen policy to evaluate (default: the reference policy)")  # fmt: skip
     p.add_argument("--jobs", type=int, default=1, help="worker processes, one trace per method each (default: 1)")
     p.add_argument("--out", required=True, help="folder for the traces and summary.json")
-    p.add_argument("--force", action="store_true", help="replace eval traces already in --out")
+    p.add_argument("--force", action="store_true",
+                   help="replace an evaluation already in --out, once the new one has finished")  # fmt: skip
+    # Signing needs the verifier, which replay does not import: `town eval` runs through
+    # `town_cli.evaluate`, which signs the traces once this command has written them.
+    p.add_argument("--sign", metavar="KEYFILE", default=None,
+                   help="after the run, verify and sign each trace with this private key (TRACE.sig.json)")  # fmt: skip
 
 
 def eval_config(args: argparse.Namespace):  # type: ignore[no-untyped-def]
@@ -62,8 +68,8 @@ def eval_config(args: argparse.Namespace):  # type: ignore[no-untyped-def]
 
 
 def run_eval_command(args: argparse.Namespace) -> int:
-    """`town eval`: run, write summary.json, print the summary table."""
-    from replay.evaluate import format_summary, plan, run_eval
+    """`town eval`: run (traces and summary.json, see `replay.evaluate.run_eval`), print the summary table."""
+    from replay.evaluate import check_eval_output, format_summary, plan, run_eval
 
     config = eval_config(args)
     if config.policy is not None:
@@ -73,17 +79,11 @@ def run_eval_command(args: argparse.Namespace) -> int:
     if not 1 <= args.jobs <= 64:
         raise UsageError(f"--jobs must be between 1 and 64, got {args.jobs}")
     out = Path(args.out)
+    check_eval_output(out, force=args.force, inputs=(config.memory,))  # before the first line of output
     episodes = len(plan(config)) * len(config.methods)
     print(f"eval {config.run_id}: {episodes} episodes ({len(config.methods)} methods, paired) -> {out}/",
           file=sys.stderr)  # fmt: skip
-    result = run_eval(config, out, jobs=args.jobs, force=args.force)
-    summary = {
-        "run_id": config.run_id,
-        "traces": [p.name for p in result.traces],
-        "outcomes": [{"method": m, "suite": s, "axis": a, "successes": k, "episodes": n}
-                     for (m, s, a), (k, n) in sorted(result.outcomes.items())],  # fmt: skip
-    }
-    (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n", encoding="utf-8")
+    result = run_eval(config, out, jobs=args.jobs, force=args.force)  # writes summary.json too
     print(format_summary(result, config))
     print(f"traces: {', '.join(str(p) for p in result.traces)}")
     return EXIT_OK
@@ -133,6 +133,8 @@ def add_replay_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--episode", action="append", default=None, metavar="ID",
                    help="replay only this episode id (repeatable)")  # fmt: skip
     p.add_argument("--json", default=None, help="also write the results as JSON to this file")
+    p.add_argument("--force", action="store_true",
+                   help="overwrite --json if it exists; write into a non-empty --plots folder")  # fmt: skip
     p.add_argument("--model", default=None, help="logged episodes: MJCF of the arm (default: piper-control's PiPER)")
     p.add_argument("--joint-tolerance", type=float, default=1e-4,
                    help="logged episodes: largest joint difference counted identical (default: 1e-4)")  # fmt: skip
@@ -155,8 +157,16 @@ def run_replay_command(args: argparse.Namespace) -> int:
         raise UsageError(f"--joint-tolerance must be a non-negative number, got {args.joint_tolerance}")
     if args.model is not None and not Path(args.model).is_file():
         raise UsageError(f"--model {args.model}: no such file")
+    # The outputs are checked before anything is replayed: an existing one, an input, odd paths.
+    inputs = [*args.traces, *files, args.model]
+    if args.json is not None:
+        check_file_output(args.json, force=args.force, inputs=inputs)
     if args.plots is not None:
-        Path(args.plots).mkdir(parents=True, exist_ok=True)
+        plots = check_folder_output(args.plots, force=args.force, inputs=inputs)
+        try:
+            plots.mkdir(exist_ok=True)
+        except OSError as err:
+            raise OutputError(plots, f"cannot create: {err.strerror or err}") from err
     if not args.action_tolerance >= 0:
         raise UsageError(f"--action-tolerance must be a non-negative number, got {args.action_tolerance}")
     policy = load_policy(args.policy) if args.policy else None
@@ -184,7 +194,7 @@ def run_replay_command(args: argparse.Namespace) -> int:
                  "seconds": r.seconds, "reason": r.reason, "details": list(r.details),
                  "divergence": None if r.divergence is None else vars(r.divergence)} for r in results]  # fmt: skip
         blob = json.dumps({"episodes": rows, "damaged": damaged}, indent=2)
-        Path(args.json).write_text(blob + "\n", encoding="utf-8")
+        write_text(args.json, blob + "\n", force=args.force, inputs=inputs)
     if damaged or counts["unreplayable"]:
         return EXIT_DATA
     return EXIT_VIOLATION if counts["diverged"] else EXIT_OK

@@ -16,17 +16,20 @@ import multiprocessing as mp
 import os
 import queue
 import sys
-from collections.abc import Callable
+import tempfile
+from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 from tqdm import tqdm
 
 from schema.errors import DataError, TownError, UsageError
+from schema.outputs import PARTIAL_SUFFIX, OutputError, check_folder_output, locked, write_text
 from schema.records import METHODS
 from town_core.config import TownConfig
 
 BACKEND = "mujoco-tabletop"
+SUMMARY_NAME = "summary.json"
 # Cells: every suite under no perturbation, then under each LIBERO-Plus axis.
 DEFAULT_METHODS = ("base", "raw_append", "town")
 
@@ -153,25 +156,97 @@ def trace_path(out: Path, method: str, shard: int) -> Path:
     return out / f"eval-{method}-s{shard}.mcap"
 
 
+def eval_outputs(out: Path) -> list[Path]:
+    """What an evaluation left in `out`: its traces and its summary.json."""
+    if not out.is_dir():
+        return []
+    return sorted([*out.glob("eval-*.mcap"), *(p for p in [out / SUMMARY_NAME] if p.exists())])
+
+
+def check_eval_output(out: Path, *, force: bool, inputs: Sequence[str | None] = ()) -> None:
+    """Raise a usage error for an `out` that `run_eval` would refuse: an odd path (a file, no parent
+    folder), one holding an input, or (without `force`) one already holding an evaluation."""
+    check_folder_output(out, force=True, inputs=inputs)
+    old = eval_outputs(out)
+    if old and not force:
+        raise UsageError(f"{out} already holds {len(old)} eval output(s); pass --force to replace them")
+
+
+def summary(result: EvalResult, config: EvalConfig) -> dict[str, object]:
+    """The content of summary.json: the run id, the trace names and the outcomes per cell."""
+    return {
+        "run_id": config.run_id,
+        "traces": [p.name for p in result.traces],
+        "outcomes": [{"method": m, "suite": s, "axis": a, "successes": k, "episodes": n}
+                     for (m, s, a), (k, n) in sorted(result.outcomes.items())],  # fmt: skip
+    }
+
+
 def run_eval(config: EvalConfig, out: Path, *, jobs: int = 1, force: bool = False, progress: bool = True) -> EvalResult:
-    """Run every work item under every method; `jobs` worker processes, one trace per method per worker."""
+    """Run every work item under every method; `jobs` worker processes, one trace per method per worker.
+
+    Writes the traces and summary.json into the folder `out` (created if absent; its parent must
+    exist). A folder already holding an evaluation (`eval_outputs`) is refused without `force`.
+    Without one to replace, the traces are written in place, created exclusively, so a killed run
+    leaves its truncated traces (and no summary.json) for `town verify` and `town trace recover`.
+    With one (`force`), the new traces go to `out/.eval.<random>.partial/` and are swapped in only
+    once the run has finished: the old summary.json is removed first, the traces moved, the old
+    traces the new run does not rewrite removed, the new summary.json written last. So
+    summary.json always describes the traces beside it, and a killed or failed run leaves the old
+    evaluation intact (its own traces stay in the partial folder, which folder searches skip).
+    A second run into the same `out` while one runs stops at once (`OutputError`).
+    """
     items = plan(config)
     jobs = max(1, min(jobs, len(items)))
     if config.memory is not None:
         from town_core.memory import load_memory
 
         load_memory(config.memory)  # a malformed memory fails here, before anything is created
-    if out.exists() and not out.is_dir():
-        raise UsageError(f"{out} is a file; --out names a folder")
-    existing = sorted(out.glob("eval-*.mcap")) if out.is_dir() else []
-    if existing and not force:
-        raise UsageError(f"{out} already holds {len(existing)} eval trace(s); pass --force to replace them")
+    # Odd paths here; the existing outputs are checked again under the lock below.
+    check_eval_output(out, force=force, inputs=(config.memory,))
+    created = not out.exists()
     try:
-        out.mkdir(parents=True, exist_ok=True)
+        out.mkdir(exist_ok=True)
     except OSError as err:
-        raise UsageError(f"cannot create {out}: {err.strerror or err}") from err
-    for path in existing:
-        path.unlink()
+        raise OutputError(out, f"cannot create: {err.strerror or err}") from err
+    try:
+        with locked(out):
+            old = eval_outputs(out)
+            if old and not force:
+                raise UsageError(f"{out} already holds {len(old)} eval output(s); pass --force to replace them")
+            work = Path(tempfile.mkdtemp(dir=out, prefix=".eval.", suffix=PARTIAL_SUFFIX)) if old else out
+            try:
+                result = _run_into(config, work, items, jobs, progress)
+            except BaseException:
+                if work != out and not any(work.iterdir()):
+                    work.rmdir()  # failed before its first trace: nothing to keep
+                raise
+            _install(out, work, old, result, config)
+    except BaseException:
+        if created and not any(out.iterdir()):
+            out.rmdir()  # a run that wrote nothing leaves no folder
+        raise
+    return result
+
+
+def _install(out: Path, work: Path, old: list[Path], result: EvalResult, config: EvalConfig) -> None:
+    """Move a finished run's traces from `work` into `out` (see `run_eval`) and write summary.json last."""
+    if work != out:
+        (out / SUMMARY_NAME).unlink(missing_ok=True)  # first: no summary may describe a mix of runs
+        moved = []
+        for trace in result.traces:
+            os.replace(trace, out / trace.name)
+            moved.append(out / trace.name)
+        result.traces = moved
+        kept = {p.name for p in moved}
+        for path in old:
+            if path.name not in kept:
+                path.unlink(missing_ok=True)
+        work.rmdir()
+    write_text(out / SUMMARY_NAME, json.dumps(summary(result, config), indent=2) + "\n", force=False)
+
+
+def _run_into(config: EvalConfig, out: Path, items: list[WorkItem], jobs: int, progress: bool) -> EvalResult:
     shards = [items[k::jobs] for k in range(jobs)]
     result = EvalResult(traces=[trace_path(out, m, k) for k in range(jobs) for m in config.methods])
     bar = tqdm(total=len(items) * len(config.methods), desc="eval", unit="episode", file=sys.stderr,
@@ -198,6 +273,7 @@ def run_shard(
     from replay.policy.reference import ReferencePolicy
     from replay.runner import run_episode
     from replay.sim.env import TabletopEnv
+    from replay.sim.render import FrameRenderer
     from replay.sim.tasks import task_by_name
     from town_core.interface import TownInterface
     from town_core.policy import FrozenPolicy, load_policy
@@ -207,6 +283,7 @@ def run_shard(
                             else ReferencePolicy(renderer=config.renderer, image_size=config.image_size))  # fmt: skip
     recorders = []
     encoder = None
+    renderer = FrameRenderer(config.image_size, config.image_size)  # its GL context opens at the first frame
     try:
         for method in config.methods:
             run_id = f"{config.run_id}-{method}"
@@ -217,17 +294,19 @@ def run_shard(
                                              mujoco_version=mujoco.__version__, shard=shard))  # fmt: skip
         for item in items:
             task = task_by_name(item.task)
-            for method, recorder in zip(config.methods, recorders, strict=True):
-                env = TabletopEnv(task, item.axis, item.seed, image_size=config.image_size)
-                try:
+            # One simulator per initial state (compiled and settled once), reset for each method.
+            env = TabletopEnv(task, item.axis, item.seed, image_size=config.image_size, renderer=renderer)
+            try:
+                for method, recorder in zip(config.methods, recorders, strict=True):
                     episode = recorder.start(item.instruction, episode_id=item.episode_id, suite=item.suite,
                                              task=item.task, axis=item.axis, cell=item.cell,
                                              seed=item.seed)  # fmt: skip
                     record = run_episode(env, episode, task.max_steps)
-                finally:
-                    env.close()
-                done(method, item.suite, item.axis, bool(record.success))
+                    done(method, item.suite, item.axis, bool(record.success))
+            finally:
+                env.close()
     finally:
+        renderer.close()  # the worker's one GL context
         for recorder in recorders:
             recorder.close()
 
@@ -242,7 +321,9 @@ def _run_parallel(
                for k, shard in enumerate(shards)]  # fmt: skip
     for w in workers:
         w.start()
-    finished, failure = 0, None
+    finished = 0
+    # The TownError a worker raised: errors pickle, so it is re-raised here with its own class.
+    failure: TownError | None = None
     try:
         while finished < len(workers):
             try:
@@ -258,7 +339,7 @@ def _run_parallel(
             elif message[0] == "finished":
                 finished += 1
             else:
-                failure = message
+                failure = message[1]
                 break
     finally:
         if failure is not None or finished < len(workers):
@@ -267,8 +348,7 @@ def _run_parallel(
         for w in workers:
             w.join()
     if failure is not None:
-        _, kind, text = failure
-        raise UsageError(text) if kind == "usage" else DataError(text)
+        raise failure
 
 
 def _worker(config: EvalConfig, out: Path, shard: int, items: list[WorkItem], messages: mp.Queue) -> None:  # type: ignore[type-arg]
@@ -276,11 +356,8 @@ def _worker(config: EvalConfig, out: Path, shard: int, items: list[WorkItem], me
     os.environ.setdefault("MUJOCO_GL", "egl")
     try:
         run_shard(config, out, shard, items, lambda *outcome: messages.put(("episode", *outcome)))
-    except UsageError as err:
-        messages.put(("error", "usage", str(err)))
-        return
     except TownError as err:
-        messages.put(("error", "data", str(err)))
+        messages.put(("error", err))
         return
     messages.put(("finished",))
 

@@ -12,6 +12,8 @@ from pathlib import Path
 
 import numpy as np
 
+from schema.outputs import StagedFile
+
 # The 7-layout of a PiPER state or command (joint1..joint6 in rad, then the gripper opening in m),
 # here rather than in replay.piper so that code generating motions needs no mujoco.
 PIPER_JOINTS = ("joint1", "joint2", "joint3", "joint4", "joint5", "joint6")
@@ -131,5 +133,7 @@ def plot_paths(logged: np.ndarray, replayed: np.ndarray, out: Path, title: str) 
         ax.legend(loc="best", fontsize="small")
     figure.suptitle(title)
     out.parent.mkdir(parents=True, exist_ok=True)
-    figure.savefig(out, format="png", metadata={"Software": None})
+    # Written beside `out` and renamed over it once complete (`schema.outputs`).
+    with StagedFile(out, force=True) as staged:
+        figure.savefig(staged.path, format="png", metadata={"Software": None})
     return out

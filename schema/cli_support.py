@@ -2,11 +2,14 @@
 
 0 success; 1 a verified property is violated (`verify` only); 2 bad data (an input line, a
 memory or manifest file, a trace); 3 bad usage. Errors print one line, never a traceback.
+141 (128 + SIGPIPE, what a shell reports for `yes | head`): whoever read stdout closed it
+early (`town-verify traces/ | head`); the command stops quietly.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from collections.abc import Callable
 from typing import NoReturn
@@ -14,6 +17,7 @@ from typing import NoReturn
 from schema.errors import DataError, UsageError
 
 EXIT_OK, EXIT_VIOLATION, EXIT_DATA, EXIT_USAGE = 0, 1, 2, 3
+EXIT_BROKEN_PIPE = 128 + 13  # 128 + SIGPIPE
 
 
 class Parser(argparse.ArgumentParser):
@@ -24,10 +28,28 @@ class Parser(argparse.ArgumentParser):
         self.exit(EXIT_USAGE, f"{self.prog}: error: {message}\n")
 
 
-def run_guarded(command: Callable[[argparse.Namespace], int], args: argparse.Namespace, prog: str) -> int:
-    """Run a command, mapping the project's errors to one stderr line and an exit code."""
+def stdout_closed() -> int:
+    """After a `BrokenPipeError` on stdout: point stdout at /dev/null, so that the interpreter's
+    final flush cannot fail again (the Python docs' recipe, `signal` module); returns 141."""
+    devnull = os.open(os.devnull, os.O_WRONLY)
     try:
-        return command(args)
+        os.dup2(devnull, sys.stdout.fileno())
+    except (OSError, ValueError):  # stdout has no file descriptor (captured): nothing to redirect
+        pass
+    finally:
+        os.close(devnull)
+    return EXIT_BROKEN_PIPE
+
+
+def run_guarded(command: Callable[[argparse.Namespace], int], args: argparse.Namespace, prog: str) -> int:
+    """Run a command, mapping the project's errors to one stderr line and an exit code, and a
+    closed stdout (`| head`) to a quiet exit 141."""
+    try:
+        code = command(args)
+        sys.stdout.flush()  # a pipe closed after the last print fails here, not at interpreter exit
+        return code
+    except BrokenPipeError:
+        return stdout_closed()
     except DataError as err:
         print(f"{prog}: error: {err}", file=sys.stderr)
         return EXIT_DATA

@@ -144,6 +144,14 @@ class RunHeader(_Record):
     """Id of the run, shared by all its shards."""
     shard: int = Field(default=0, ge=0)
     """Index of this file among the run's shards (0 for a single-file run)."""
+    route_prefix: str | None = None
+    """Route ids of this file are `<route_prefix>-<n>`, n zero-padded to 6 digits and counting up by one from
+    `first_route` in file order (schema 1.2; None in older traces, whose prefix is the first route's)."""
+    first_route: int = Field(default=1, ge=1)
+    """Number of the file's first route (an interface that writes a second trace continues its count)."""
+    routes_copied: bool = False
+    """True when the routes were copied from another trace (`town import lerobot --routes`): they keep that
+    trace's ids, so only their uniqueness is checked."""
     created_unix_ns: int
     """When the file was created, in nanoseconds since the Unix epoch."""
     method: MethodName
@@ -454,6 +462,12 @@ class TraceEnd(_Record):
     """Number of `Step` records in the file."""
     episodes: int = Field(ge=0)
     """Number of `Episode` records in the file."""
+    recovery: Literal["recovered", "salvaged"] | None = None
+    """Set by `town trace recover`: `recovered` when the source was cut at its end (every complete record
+    kept), `salvaged` when it was damaged inside and records after the damage were dropped (`--salvage`);
+    None for a trace its writer closed."""
+    recovered_from_sha256: Sha256 | None = None
+    """SHA-256 of the damaged file the trace was recovered from."""
 
 
 AnyRecord = Annotated[RunHeader | Route | Step | Episode | TraceEnd, Field(discriminator="kind")]

@@ -4,6 +4,13 @@ A writer killed mid-run (or a file cut in transit) leaves a trace without its `t
 footer, possibly ending inside a record. `recover_trace` streams the readable prefix and writes it
 to a new file with a fresh `trace_end` whose counts are what survived; the damaged input is never
 modified. Records keep their `seq`, since the prefix is consecutive from the header.
+
+Only a file cut at its end is recovered: damage inside the file (a CRC that fails, a corrupted
+chunk, a summary that disagrees with the data) may hide or change records after it, so it is
+refused (`RecoveryRefusedError`, exit 2) unless the caller asks to `salvage` the prefix before
+the damage. Either way the new `trace_end` says so (`recovery`: "recovered" or "salvaged", and
+the damaged file's SHA-256), and `town verify` reports it: a rewritten trace never passes for one
+its writer closed.
 """
 
 from __future__ import annotations
@@ -11,7 +18,9 @@ from __future__ import annotations
 import os
 from dataclasses import dataclass
 
-from schema.errors import TraceError, UsageError
+from schema.errors import TraceError, TraceTruncatedError, UsageError
+from schema.hashing import sha256_file
+from schema.outputs import check_file_output
 from schema.reader import iter_trace
 from schema.records import Episode, Route, RunHeader, Step, TraceEnd
 from schema.writer import StrPath, TraceWriter
@@ -28,21 +37,29 @@ class Recovery:
     episodes: int
     # The reader's one-line reason the input ends early (None when it was complete).
     damage: str | None
+    # "recovered" (cut at its end) or "salvaged" (damaged inside, the prefix kept); None when complete.
+    mode: str | None = None
 
 
-def recover_trace(src: StrPath, dst: StrPath, *, force: bool = False) -> Recovery:
+class RecoveryRefusedError(TraceError):
+    """The trace is damaged inside, not only cut at its end: recovering it needs `--salvage`."""
+
+
+def recover_trace(src: StrPath, dst: StrPath, *, force: bool = False, salvage: bool = False) -> Recovery:
     """Rewrite the readable prefix of `src` into `dst`; `src` is only read.
 
-    Raises TraceError when not even the run header is readable, UsageError when `dst` exists
-    (without `force`) or is `src`.
+    Raises TraceError when not even the run header is readable, RecoveryRefusedError when the
+    damage is inside the file and `salvage` is False, UsageError when `dst` exists (without
+    `force`) or is `src`.
     """
     if os.path.abspath(src) == os.path.abspath(dst):
         raise UsageError(f"{dst}: the recovered trace must go to another file than the damaged one")
-    if os.path.exists(dst) and not force:
-        raise UsageError(f"{dst} exists; pass --force to overwrite it")
+    # The same file by another name (a link), an odd path, an existing one without force: OutputError.
+    check_file_output(dst, force=force, inputs=(src,))
     header: RunHeader | None = None
     body: list[Route | Step | Episode] = []
     damage: str | None = None
+    mode = "recovered"
     try:
         for record in iter_trace(src):
             if isinstance(record, RunHeader):
@@ -52,13 +69,19 @@ def recover_trace(src: StrPath, dst: StrPath, *, force: bool = False) -> Recover
     except TraceError as err:
         if header is None:
             raise
+        if not isinstance(err, TraceTruncatedError) and not salvage:
+            raise RecoveryRefusedError(err.path, err.where, f"{err.problem}; the damage is inside the file, not "
+                                       "at its end: pass --salvage to keep the records before it") from err  # fmt: skip
         damage = str(err)
+        mode = "recovered" if isinstance(err, TraceTruncatedError) else "salvaged"
     assert header is not None  # iter_trace raises unless the first record is the header
     counts = (sum(isinstance(r, Route) for r in body), sum(isinstance(r, Step) for r in body),
               sum(isinstance(r, Episode) for r in body))  # fmt: skip
     if damage is None:
         return Recovery(None, *counts, damage=None)
-    with TraceWriter(dst, header, flush_every=1000) as writer:
+    digest = sha256_file(os.fspath(src))
+    with TraceWriter(dst, header, flush_every=1000, force=force, inputs=(src,)) as writer:
         for record in body:
             writer.write(record)
-    return Recovery(os.fspath(dst), *counts, damage=damage)
+        writer.close(recovery=mode, recovered_from_sha256=digest)
+    return Recovery(os.fspath(dst), *counts, damage=damage, mode=mode)

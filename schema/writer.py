@@ -3,7 +3,11 @@
 `TraceWriter` stamps `seq` (header 0, then consecutive) and flushes a complete zstd chunk every
 `flush_every` records, so a process killed even by SIGKILL leaves a file whose flushed records
 all read back; such a file lacks the `TraceEnd` and the MCAP footer. A flush reaches the
-operating system, not the disk: it survives a killed process, not a power cut.
+operating system, not the disk: it survives a killed process, not a power cut; `close` fsyncs.
+
+Where the file goes (`schema.outputs.StreamedFile`): a new trace is created exclusively at its
+path (an existing file is refused), so a killed writer's records are where readers look; with
+`force`, an existing file is replaced only by a complete trace, renamed over it on `close`.
 """
 
 from __future__ import annotations
@@ -11,6 +15,7 @@ from __future__ import annotations
 import json
 import os
 import time
+from collections.abc import Iterable
 from types import TracebackType
 from typing import Any, TypeAlias, TypeVar, cast
 
@@ -26,6 +31,7 @@ from schema.constants import (
     TOPIC_BY_KIND,
 )
 from schema.export import record_json_schema, schema_name
+from schema.outputs import StreamedFile
 from schema.records import Episode, Route, RunHeader, Step, TraceEnd
 
 Record: TypeAlias = RunHeader | Route | Step | Episode | TraceEnd
@@ -42,9 +48,13 @@ class TraceWriter:
 
     As a context manager it closes the trace on a normal exit; on an exception it calls `abort`,
     so that a run that failed can never pass for a complete one.
+
+    `path` must not exist (`OutputExistsError`) unless `force`; it must not be one of `inputs`;
+    an odd path (no such folder, a folder) is an `OutputError`. All three are usage errors.
     """
 
-    def __init__(self, path: StrPath, header: RunHeader, *, flush_every: int = 1) -> None:
+    def __init__(self, path: StrPath, header: RunHeader, *, flush_every: int = 1, force: bool = False,
+                 inputs: Iterable[StrPath | None] = ()) -> None:  # fmt: skip
         if flush_every < 1:
             raise ValueError(f"flush_every must be >= 1, got {flush_every}")
         self._path = os.fspath(path)
@@ -54,7 +64,8 @@ class TraceWriter:
         self._unflushed = 0
         self._closed = False
         # Open for the writer's lifetime, not a block: closed by close() or abort().
-        self._file = open(self._path, "wb")  # noqa: SIM115
+        self._output = StreamedFile(self._path, force=force, inputs=inputs)
+        self._file = self._output.file
         try:
             # The data-section CRC also covers chunk headers and indexes, which chunk CRCs do not.
             self._mcap = Writer(self._file, compression=CompressionType.ZSTD, enable_data_crcs=True)
@@ -68,7 +79,7 @@ class TraceWriter:
             self._emit(header)
             self.flush()
         except BaseException:
-            self._file.close()
+            self._output.discard()  # not even the header was written: leave nothing behind
             raise
 
     @property
@@ -128,8 +139,9 @@ class TraceWriter:
         self._mcap.flush()  # type: ignore[no-untyped-call]
         self._unflushed = 0
 
-    def close(self) -> TraceEnd | None:
-        """Write the `TraceEnd` with the per-kind counts and the MCAP footer; returns the TraceEnd.
+    def close(self, **end_fields: object) -> TraceEnd | None:
+        """Write the `TraceEnd` with the per-kind counts and the MCAP footer, fsync, and (with
+        `force` over an existing file) rename the trace into place; returns the TraceEnd.
 
         Idempotent: closing a closed (or aborted) writer does nothing and returns None.
         """
@@ -137,20 +149,26 @@ class TraceWriter:
             return None
         counts = self._counts
         routes, steps, episodes = counts[KIND_ROUTE], counts[KIND_STEP], counts[KIND_EPISODE]
-        end = TraceEnd(seq=self._next_seq, routes=routes, steps=steps, episodes=episodes)
+        # `end_fields`: further TraceEnd fields (`town trace recover` marks what it rewrote).
+        end = TraceEnd.model_validate({**end_fields, "seq": self._next_seq, "routes": routes, "steps": steps,
+                                       "episodes": episodes})  # fmt: skip
         try:
             self._emit(end)
             self._mcap.finish()  # type: ignore[no-untyped-call]
-        finally:
+        except BaseException:
             self._closed = True
-            self._file.close()
+            self._output.abort()
+            raise
+        self._closed = True
+        self._output.commit()
         return end
 
     def abort(self) -> None:
         """Flush what was written and close the file without `TraceEnd` or MCAP footer.
 
         The file then reads as truncated: every record written before is yielded, then
-        `TraceTruncatedError`. Idempotent.
+        `TraceTruncatedError`. It stays at `path`, or, when it was to replace an existing file,
+        beside it as `.<name>.<random>.partial` (the old file intact). Idempotent.
         """
         if self._closed:
             return
@@ -158,7 +176,7 @@ class TraceWriter:
             self._mcap.flush()  # type: ignore[no-untyped-call]
         finally:
             self._closed = True
-            self._file.close()
+            self._output.abort()
 
     def __enter__(self) -> TraceWriter:
         return self

@@ -8,6 +8,10 @@
 4. `town replay` of a sample of the evaluation's episodes (the first of each trace);
 5. `town report` over everything: traces/report/report.md and .html with the plots.
 Returns the worst exit code of verification and replay.
+
+Evidence: every output path is checked before the first stage runs; without `--force` a demo
+refuses to start when any of them exists, and with it each is replaced only once its new version
+is complete. The demo never deletes a file it did not write in this run.
 """
 
 from __future__ import annotations
@@ -18,6 +22,7 @@ from collections import Counter
 from pathlib import Path
 
 from schema.io import iter_trace
+from schema.outputs import OutputError, check_file_output, check_folder_output
 from schema.records import Route
 from town_core.config import TownConfig
 from town_core.inputs import RouteInput
@@ -30,8 +35,30 @@ from town_core.routing import route_all
 DEMO_RUNS = (("town", "strict"), ("town", "paper"), ("raw_append", "paper"), ("base", "paper"))
 
 
-def run_main_job(out_dir: Path, *, jobs: int | None = None, episodes_per_cell: int = 1, seed: int = 0) -> int:
-    """Run the five stages into `out_dir`; returns 0 when everything verifies and replays identically."""
+def demo_outputs(out_dir: Path) -> tuple[list[Path], Path, Path]:
+    """Where the demo writes: the routing-audit traces, the evaluation folder, the report folder."""
+    return [out_dir / "libero" / _trace_name(m, p) for m, p in DEMO_RUNS], out_dir / "eval", out_dir / "report"
+
+
+def check_demo_outputs(out_dir: Path, *, force: bool) -> None:
+    """Raise a usage error, before anything runs, for an odd `out_dir` or (without `force`) an existing output."""
+    from replay.evaluate import check_eval_output
+
+    check_folder_output(out_dir, force=True)
+    traces, evaluation, report = demo_outputs(out_dir)
+    if traces[0].parent.exists():
+        for trace in traces:
+            check_file_output(trace, force=force)
+    if out_dir.is_dir():
+        check_eval_output(evaluation, force=force)
+        check_folder_output(report, force=force)
+
+
+def run_main_job(out_dir: Path, *, jobs: int | None = None, episodes_per_cell: int = 1, seed: int = 0,
+                 force: bool = False) -> int:  # fmt: skip
+    """Run the five stages into `out_dir`; returns 0 when everything verifies and replays identically.
+
+    Without `force`, refuses (before the first stage) to run when one of its outputs exists."""
     from replay.evaluate import DEFAULT_METHODS, EvalConfig, format_summary, run_eval
     from replay.replayer import replay_file
     from replay.sim.axes import CELL_AXES
@@ -39,13 +66,19 @@ def run_main_job(out_dir: Path, *, jobs: int | None = None, episodes_per_cell: i
     from verifier.audit_report import write_report
 
     jobs = jobs or min(2, os.cpu_count() or 1)
+    check_demo_outputs(out_dir, force=force)
+    for folder in (out_dir, out_dir / "libero"):
+        try:
+            folder.mkdir(exist_ok=True)
+        except OSError as err:
+            raise OutputError(folder, f"cannot create: {err.strerror or err}") from err
     print("== 1/5 routing audit: the original LIBERO instructions")
-    routing = run_routing_audit(out_dir / "libero")
+    routing = run_routing_audit(out_dir / "libero", force=force)
     config = EvalConfig(suites=SUITES, axes=CELL_AXES, episodes_per_cell=episodes_per_cell,
                         methods=DEFAULT_METHODS, seed=seed)  # fmt: skip
     print(f"== 2/5 paired evaluation: {len(SUITES)} suites x {len(CELL_AXES)} cells x {episodes_per_cell} "
           f"episode(s) x {len(DEFAULT_METHODS)} methods, {jobs} worker(s)")  # fmt: skip
-    result = run_eval(config, out_dir / "eval", jobs=jobs, force=True)
+    result = run_eval(config, out_dir / "eval", jobs=jobs, force=force)
     print(format_summary(result, config))
     print("\n== 3/5 verification")
     verified = verify_traces([*routing, *result.traces])
@@ -57,13 +90,19 @@ def run_main_job(out_dir: Path, *, jobs: int | None = None, episodes_per_cell: i
             replayed = max(replayed, {"identical": 0, "diverged": 1, "unreplayable": 2}[r.status])
             break
     print("\n== 5/5 report")
-    written = write_report([str(out_dir / "libero"), str(out_dir / "eval")], out_dir / "report")
+    written = write_report([str(out_dir / "libero"), str(out_dir / "eval")], out_dir / "report", force=force)
     print(f"wrote {len(written)} files to {out_dir / 'report'}: {', '.join(p.name for p in written)}")
     return max(verified, replayed)
 
 
-def run_routing_audit(out_dir: Path) -> list[Path]:
-    """Route the embedded LIBERO tasks with every DEMO_RUNS configuration; returns the traces."""
+def _trace_name(method: str, profile: str) -> str:
+    return f"libero_{method}_{profile}.mcap" if method == "town" else f"libero_{method}.mcap"
+
+
+def run_routing_audit(out_dir: Path, *, force: bool = False) -> list[Path]:
+    """Route the embedded LIBERO tasks with every DEMO_RUNS configuration; returns the traces.
+
+    A trace that exists is replaced (once complete) only with `force`."""
     tasks = libero_tasks()
     goals = {f"{t.suite}/{t.task}": t.goal for t in tasks}
     inputs = [RouteInput(i + 1, t.instruction, f"{t.suite}/{t.task}", None) for i, t in enumerate(tasks)]
@@ -73,9 +112,8 @@ def run_routing_audit(out_dir: Path) -> list[Path]:
     for method, profile in DEMO_RUNS:
         interface = TownInterface(TownConfig(method=method, profile=profile), encoder=encoder)
         encoder = encoder if encoder is not None else interface.encoder
-        out = out_dir / (f"libero_{method}_{profile}.mcap" if method == "town" else f"libero_{method}.mcap")
-        out.unlink(missing_ok=True)
-        counts = route_all(interface, inputs, out, source="<builtin>/libero_tasks.jsonl")
+        out = out_dir / _trace_name(method, profile)
+        counts = route_all(interface, inputs, out, source="<builtin>/libero_tasks.jsonl", force=force)
         matched = _goal_matches(out, goals)
         share = f"{matched}/{counts['authorized']}" if method != "raw_append" else "n/a"
         shown = profile if method == "town" else "-"
@@ -111,8 +149,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out-dir", default="traces", help="folder for traces and report (default: traces/)")
     p.add_argument("--jobs", type=int, default=None, help="evaluation workers (default: up to 2)")
     p.add_argument("--episodes-per-cell", type=int, default=1, help="episodes per cell (default: 1)")
+    p.add_argument("--force", action="store_true",
+                   help="replace an earlier demo's outputs, each once its new version is complete")  # fmt: skip
 
 
 def run(args: argparse.Namespace) -> int:
     """`town demo`: the five stages; the worst exit code of verification and replay."""
-    return run_main_job(Path(args.out_dir), jobs=args.jobs, episodes_per_cell=args.episodes_per_cell)
+    return run_main_job(Path(args.out_dir), jobs=args.jobs, episodes_per_cell=args.episodes_per_cell,
+                        force=args.force)  # fmt: skip

@@ -15,7 +15,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import cast
 
-from schema.cli_support import Parser, run_guarded
+from schema.cli_support import Parser, run_guarded, stdout_closed
 
 
 @dataclass(frozen=True)
@@ -44,13 +44,17 @@ COMMANDS: dict[str, Command] = {
     "report": Command("Markdown + HTML audit report with the paper's tables, tests and plots",
                       "town_cli.report:add_arguments", "town_cli.report:run"),  # fmt: skip
     "eval": Command("paired simulated evaluation on the embedded MuJoCo tabletop",
-                    "replay.cli:add_eval_arguments", "replay.cli:run_eval_command"),  # fmt: skip
+                    "replay.cli:add_eval_arguments", "town_cli.evaluate:run"),  # fmt: skip
     "import": Command("import logged episodes (LeRobot datasets) into a trace",
                       "replay.cli:add_import_arguments", "replay.cli:run_import_command"),  # fmt: skip
     "replay": Command("re-execute recorded episodes and report where they diverge",
                       "replay.cli:add_replay_arguments", "replay.cli:run_replay_command"),  # fmt: skip
     "fuzz": Command("property-based fuzzing of the interface as configured",
                     "town_fuzz.cli:add_arguments", "town_fuzz.cli:run"),  # fmt: skip
+    "keygen": Command("write a new Ed25519 key pair for signing traces (KEYFILE, mode 0600, and KEYFILE.pub)",
+                      "town_cli.keys:add_keygen_arguments", "town_cli.keys:run_keygen"),  # fmt: skip
+    "sign": Command("verify traces and sign each with a private key (TRACE.sig.json, a DSSE envelope)",
+                    "town_cli.keys:add_sign_arguments", "town_cli.keys:run_sign"),  # fmt: skip
     "demo": Command("the main job: LIBERO routing audit, paired MuJoCo evaluation, verify, replay, report",
                     "town_cli.demo:add_arguments", "town_cli.demo:run"),  # fmt: skip
 }
@@ -86,7 +90,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     # Headless rendering; set before mujoco is first imported.
     os.environ.setdefault("MUJOCO_GL", "egl")
     argv = list(sys.argv[1:] if argv is None else argv)
-    args = build_parser(argv).parse_args(argv)
+    try:
+        args = build_parser(argv).parse_args(argv)
+    except BrokenPipeError:  # `town --help | head`
+        return stdout_closed()
     run = cast("Callable[[argparse.Namespace], int]", resolve(COMMANDS[args.command].run))
     return run_guarded(run, args, f"town {args.command}")
 

@@ -13,6 +13,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     """Options of `town report`."""
     p.add_argument("paths", nargs="+", help="trace files or folders, or one .duckdb audit database")
     p.add_argument("--out", required=True, help="folder for report.md, report.html and the PNG plots")
+    p.add_argument("--force", action="store_true", help="replace --out if it exists and is not empty")
+    p.add_argument("--allow-invalid", action="store_true",
+                   help="include traces the verifier rejects, named first (default: refuse, exit 2)")  # fmt: skip
 
 
 def run(args: argparse.Namespace) -> int:
@@ -22,6 +25,6 @@ def run(args: argparse.Namespace) -> int:
     for raw in args.paths:
         if not Path(raw).exists():
             raise UsageError(f"{raw}: no such file or folder")
-    written = write_report(args.paths, Path(args.out))
+    written = write_report(args.paths, Path(args.out), force=args.force, allow_invalid=args.allow_invalid)
     print(f"wrote {len(written)} files to {args.out}: {', '.join(p.name for p in written)}")
     return EXIT_OK

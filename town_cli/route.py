@@ -1,13 +1,14 @@
-"""`town route INPUT --out TRACE`: resolve every instruction of a file into one trace."""
+"""`town route INPUT --out TRACE [--sign KEYFILE]`: resolve every instruction of a file into one trace
+(and, with `--sign`, verify and sign it: `TRACE.sig.json`, see `town_cli.keys`)."""
 
 from __future__ import annotations
 
 import argparse
 from collections import Counter
-from pathlib import Path
 
 from schema.cli_support import EXIT_OK
-from schema.errors import UsageError
+from schema.outputs import check_file_output
+from town_cli.keys import add_sign_option
 from town_core.options import add_profile_arguments, add_routing_arguments, config_from_args
 
 
@@ -18,6 +19,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--force", action="store_true", help="overwrite --out if it exists")
     add_profile_arguments(p)
     add_routing_arguments(p)
+    add_sign_option(p)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -26,14 +28,26 @@ def run(args: argparse.Namespace) -> int:
     from town_core.interface import TownInterface
     from town_core.routing import route_all
 
-    out = Path(args.out)
-    if out.exists() and not args.force:
-        raise UsageError(f"{out} exists; pass --force to overwrite it")
     config = config_from_args(args)
+    sign = getattr(args, "sign", None)
+    # Checked first, so that a wrong --out costs no model load; checked again when it is opened.
+    out = check_file_output(args.out, force=args.force, inputs=(args.input, config.memory, config.manifest,
+                                                                config.encoder_checkpoint, sign))  # fmt: skip
+    key = None
+    if sign is not None:  # a missing key or an existing signature, before the model load
+        from schema.signing import load_signing_key
+        from town_cli.keys import check_signature_outputs
+
+        key = load_signing_key(sign)
+        check_signature_outputs([out], key, force=args.force)
     inputs = read_inputs(args.input)
     interface = TownInterface(config)
-    counts = route_all(interface, inputs, out, source=args.input)
+    counts = route_all(interface, inputs, out, source=args.input, force=args.force)
     print_counts(f"{len(inputs)} routes -> {out}", counts)
+    if key is not None:
+        from town_cli.keys import print_signed, sign_traces
+
+        print_signed(sign_traces([out], key, force=args.force))
     return EXIT_OK
 
 

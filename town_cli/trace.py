@@ -16,6 +16,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     recover.add_argument("file", help="the damaged trace (only read)")
     recover.add_argument("--out", help="where to write the recovered trace (default: FILE.recovered.mcap)")
     recover.add_argument("--force", action="store_true", help="overwrite --out if it exists")
+    recover.add_argument("--salvage", action="store_true",
+                         help="also rewrite a trace damaged inside (not only cut at its end): keep the records "
+                              "before the damage; the result is marked salvaged")  # fmt: skip
 
 
 def run(args: argparse.Namespace) -> int:
@@ -26,10 +29,10 @@ def run(args: argparse.Namespace) -> int:
     if not src.is_file():
         raise UsageError(f"{src}: no such file")
     out = Path(args.out) if args.out else src.with_suffix(".recovered.mcap")
-    result = recover_trace(src, out, force=args.force)
+    result = recover_trace(src, out, force=args.force, salvage=args.salvage)
     kept = f"{result.routes} routes, {result.steps} steps, {result.episodes} episodes"
     if result.damage is None:
         print(f"{src} is complete ({kept}); nothing to recover")
     else:
-        print(f"recovered {kept} -> {result.out}\n  dropped after: {result.damage}")
+        print(f"{result.mode} {kept} -> {result.out}\n  dropped after: {result.damage}")
     return EXIT_OK

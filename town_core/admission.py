@@ -16,6 +16,7 @@ from pydantic import BaseModel, ConfigDict, ValidationError
 
 from schema.errors import DataError, ManifestFileError, UnknownNameError
 from schema.hashing import sha256_json
+from schema.jsonsafe import loads_bounded
 from schema.records import AdmissionInfo
 
 GATES = ("always_on", "task_prior")
@@ -52,7 +53,8 @@ def load_manifest(name_or_path: str) -> Manifest:
         except (OSError, UnicodeDecodeError) as err:
             raise ManifestFileError(source, "<file>", f"cannot read: {err.__class__.__name__}: {err}") from err
     try:
-        manifest = Manifest.model_validate(json.loads(text))
+        value = loads_bounded(text, where=source, error=lambda e: ManifestFileError(source, "<json>", e.problem))
+        manifest = Manifest.model_validate(value)
     except json.JSONDecodeError as err:
         raise ManifestFileError(source, "<json>", f"not valid JSON at line {err.lineno}") from err
     except ValidationError as err:

@@ -12,6 +12,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from schema.errors import InputRecordError
+from schema.jsonsafe import loads_bounded
 
 # Longer strings are not instructions; LIBERO's longest is about 200 characters.
 MAX_INSTRUCTION_CHARS = 4096
@@ -59,7 +60,7 @@ def _optional_str(path: str, line: int, obj: dict[str, object], key: str) -> str
 
 def _jsonl_record(path: str, line: int, raw: str) -> RouteInput:
     try:
-        obj = json.loads(raw)
+        obj = loads_bounded(raw, where=path, error=lambda e: InputRecordError(path, line, "<json>", e.problem))
     except json.JSONDecodeError as err:
         raise InputRecordError(path, line, "<json>", f"not valid JSON ({err.msg} at column {err.colno})") from err
     if not isinstance(obj, dict):

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import time
 import uuid
+from collections.abc import Sequence
 from dataclasses import dataclass
 from importlib.metadata import version
 from pathlib import Path
@@ -59,8 +60,8 @@ class InstructionError(DataError):
 class Resolution:
     """The outcome of one route."""
 
-    # u*: the resolved instruction.
-    instruction: str
+    # u*: the resolved instruction (the route's `resolved_instruction`; its input is `route.instruction`).
+    resolved_instruction: str
     # p* = P(u*): the exact prompt the policy receives for the whole episode.
     prompt: str
     # SHA-256 of p*'s UTF-8 bytes.
@@ -119,6 +120,7 @@ class TownInterface:
             schema_version=SCHEMA_VERSION,
             software_version=version(DISTRIBUTION),
             run_id=self.run_id,
+            route_prefix=self.route_prefix,
             created_unix_ns=time.time_ns(),
             method=self.config.method,
             profile=self.config.profile,
@@ -131,11 +133,22 @@ class TownInterface:
             admission=self.admission.info(),
         )
 
-    def open_trace(self, path: str | Path) -> TraceWriter:
-        """A trace writer for this interface's routes, headed by its run header."""
+    def trace_header(self, **update: object) -> RunHeader:
+        """The run header for a trace that starts now: its routes are numbered from this interface's next one.
+
+        `update` sets further header fields (the policy, the shard, ...).
+        """
+        return self.header.model_copy(update={**update, "first_route": self._routes + 1})
+
+    def open_trace(self, path: str | Path, *, force: bool = False,
+                   inputs: Sequence[str | Path | None] = ()) -> TraceWriter:  # fmt: skip
+        """A trace writer for this interface's next routes, headed by `trace_header()`.
+
+        `path` must not exist unless `force`, nor be one of `inputs` (see `TraceWriter`).
+        """
         from schema.io import TraceWriter
 
-        return TraceWriter(path, self.header)
+        return TraceWriter(path, self.trace_header(), force=force, inputs=inputs)
 
     def resolve(self, instruction: str, *, label: str | None = None, input_id: str | None = None) -> Resolution:
         """Resolve the prompt for one episode whose base instruction is `instruction`.
@@ -227,7 +240,7 @@ class TownInterface:
             timings=Timings(**laps),
         )
         return Resolution(
-            instruction=resolved, prompt=prompt, prompt_sha256=route.resolved_prompt_sha256, state=state, route=route
+            resolved_instruction=resolved, prompt=prompt, prompt_sha256=route.resolved_prompt_sha256, state=state, route=route
         )
 
     @property

@@ -9,12 +9,12 @@ whether a capsule's object and target name the goal's object and target. It is a
 
 from __future__ import annotations
 
-import json
 import re
 from collections.abc import Sequence
 from dataclasses import dataclass
 from importlib import resources
 
+from schema.jsonsafe import loads_bounded
 from town_core.text import phrase
 
 # LIBERO asset names whose language name uses other words (MIT-licensed LIBERO assets).
@@ -77,4 +77,5 @@ class LiberoTask:
 def libero_tasks() -> list[LiberoTask]:
     """The 130 original tasks of libero_spatial, _object, _goal, _10 and _90."""
     text = resources.files("town_core.data").joinpath("libero_tasks.jsonl").read_text(encoding="utf-8")
-    return [LiberoTask(**json.loads(line)) for line in text.splitlines() if line]
+    lines = enumerate(text.splitlines(), start=1)
+    return [LiberoTask(**loads_bounded(line, where=f"<builtin>/libero_tasks.jsonl:{n}")) for n, line in lines if line]

@@ -16,6 +16,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 
 from schema.errors import MemoryFileError
 from schema.hashing import sha256_json
+from schema.jsonsafe import loads_bounded
 from schema.records import ContextFields
 
 MEMORY_FORMAT = "town-memory"
@@ -89,7 +90,7 @@ def _field_path(error_loc: tuple[int | str, ...]) -> str:
 def parse_memory(text: str, source: str) -> Memory:
     """Parse memory JSON text; raise MemoryFileError naming the field on any problem."""
     try:
-        raw = json.loads(text)
+        raw = loads_bounded(text, where=source, error=lambda e: MemoryFileError(source, "<json>", e.problem))
     except json.JSONDecodeError as err:
         raise MemoryFileError(source, "<json>", f"not valid JSON at line {err.lineno} column {err.colno}") from err
     try:

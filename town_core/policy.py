@@ -9,6 +9,7 @@ episode ends; it never edits actions.
 from __future__ import annotations
 
 import importlib
+import inspect
 from collections.abc import Mapping, Sequence
 from typing import Any, Protocol, runtime_checkable
 
@@ -77,6 +78,21 @@ class PromptLockedPolicy:
         return steps
 
 
+def _built(spec: str, target: object) -> object:
+    """What calling the class or factory `target` without arguments gives; a usage error for anything
+    that cannot be called so (`json:dumps`, a module constant), never a traceback."""
+    if not callable(target):
+        raise UsageError(f"--policy {spec!r}: not a frozen policy, nor a class or factory that builds one")
+    try:
+        inspect.signature(target).bind()
+    except TypeError:
+        raise UsageError(f"--policy {spec!r}: {spec.partition(':')[2]} needs arguments; expected a frozen policy, "
+                         "or a class or factory called without arguments") from None  # fmt: skip
+    except ValueError:  # no signature to inspect (some builtins): let the call decide
+        pass
+    return target()
+
+
 def load_policy(spec: str) -> FrozenPolicy:
     """The policy `module:attribute` names: a policy object, or a class or factory called without arguments."""
     module_name, _, attribute = spec.partition(":")
@@ -89,7 +105,7 @@ def load_policy(spec: str) -> FrozenPolicy:
     except AttributeError:
         raise UsageError(f"--policy {spec!r}: {module_name} has no attribute {attribute!r}") from None
     # A class passes the protocol's attribute check too: instantiate classes and factories.
-    policy = target() if isinstance(target, type) or not isinstance(target, FrozenPolicy) else target
+    policy = _built(spec, target) if isinstance(target, type) or not isinstance(target, FrozenPolicy) else target
     if not isinstance(policy, FrozenPolicy):
         raise UsageError(f"--policy {spec!r}: not a frozen policy (needs policy_id, parameter_sha256, infer, reset)")
     return policy

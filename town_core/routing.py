@@ -9,7 +9,7 @@ from pathlib import Path
 
 from tqdm import tqdm
 
-from schema.errors import InputRecordError, UsageError
+from schema.errors import InputRecordError
 from town_core.admission import LabelError
 from town_core.inputs import RouteInput
 from town_core.interface import TownInterface
@@ -24,21 +24,18 @@ def check_labels(interface: TownInterface, inputs: Sequence[RouteInput], source:
             raise InputRecordError(source, item.line, "label", str(err)) from err
 
 
-def route_all(interface: TownInterface, inputs: Sequence[RouteInput], out: Path, *, source: str) -> Counter[str]:
+def route_all(interface: TownInterface, inputs: Sequence[RouteInput], out: Path, *, source: str,
+              force: bool = False) -> Counter[str]:  # fmt: skip
     """Resolve every input in order and write each route to `out` as soon as it is decided.
 
     Inputs are checked before the file is opened; the writer flushes after every route, so a
-    run killed mid-way leaves every completed route readable. Returns routes per state.
+    run killed mid-way leaves every completed route readable. `out` must not exist unless
+    `force` (then it is replaced once the new trace is complete), nor be `source`; an odd `out`
+    is a `schema.outputs.OutputError`. Returns routes per state.
     """
     check_labels(interface, inputs, source)
     counts: Counter[str] = Counter()
-    if out.is_dir():
-        raise UsageError(f"{out} is a folder; --out names the trace file to write")
-    try:
-        out.parent.mkdir(parents=True, exist_ok=True)
-        writer = interface.open_trace(out)
-    except OSError as err:
-        raise UsageError(f"cannot write {out}: {err.strerror or err}") from err
+    writer = interface.open_trace(out, force=force, inputs=(source,))
     with writer:
         for item in tqdm(inputs, desc=f"route {out.name}", unit="route", file=sys.stderr, disable=None, leave=False):
             resolution = interface.resolve(item.instruction, label=item.label, input_id=item.input_id)

@@ -19,6 +19,7 @@ from typing import Any
 
 import duckdb
 
+from schema.outputs import StagedFolder
 from verifier import stats
 
 # The paper's axis and suite order (Tables 1 and 2); other values follow, sorted.
@@ -78,6 +79,29 @@ def _arm(row: dict[str, Any], suffix: str = "") -> str:
 
 def _pct(k: int, n: int) -> str:
     return f"{100 * k / n:.1f} ({k}/{n})" if n else "-"
+
+
+def verification_blocks(con: duckdb.DuckDBPyConnection) -> list[Block]:
+    """Whether every trace passed `town verify` on load; the files that did not (loaded with
+    --allow-invalid) with their first violation, since every table after this counts them."""
+    blocks = [_heading("Verification")]
+    try:
+        rows = _fetch(con, "SELECT * FROM unverified_traces")
+    except duckdb.CatalogException:
+        return blocks + [_para("This database predates verification on load: its traces were not checked "
+                               "by town verify when they were loaded.")]  # fmt: skip
+    if not rows:
+        return blocks + [_para("Every trace file passed town verify before it was loaded.")]
+    routes = sum(int(r["routes"] or 0) for r in rows)
+    blocks.append(_para(f"WARNING: {len(rows)} trace file(s) failed town verify and were loaded with "
+                        f"--allow-invalid; every count below includes their {routes} routes (filter on "
+                        "runs.verified in SQL to leave them out)."))  # fmt: skip
+    blocks.append(_table(
+        ("file", "violations", "warnings", "first property", "first route", "first reason"),
+        [(r["path"], r["violations"], r["warnings"], r["first_property"] or "-", r["first_route_id"] or "-",
+          r["first_reason"] or "-") for r in rows],
+    ))  # fmt: skip
+    return blocks
 
 
 def route_audit_blocks(con: duckdb.DuckDBPyConnection, out: Path) -> list[Block]:
@@ -339,17 +363,35 @@ def to_html(blocks: Sequence[Block], title: str) -> str:
             f"<style>{style}</style></head><body>{''.join(body)}</body></html>\n")  # fmt: skip
 
 
-def write_report(sources: Sequence[str], out: Path) -> list[Path]:
-    """Write report.md, report.html and the PNG plots for traces (files, folders) or one .duckdb file."""
+def write_report(sources: Sequence[str], out: Path, *, force: bool = False,
+                 allow_invalid: bool = False) -> list[Path]:  # fmt: skip
+    """Write report.md, report.html and the PNG plots for traces (files, folders) or one .duckdb file.
+
+    Traces are loaded as `town db build` loads them: one the verifier rejects stops the report
+    (`RejectedTraceError`) unless `allow_invalid`; the report then names every unverified file first.
+
+    The folder is built beside `out` and renamed into place when complete
+    (`schema.outputs.StagedFolder`): an existing non-empty `out` is replaced only with `force`;
+    `out` must not be, nor hold, a source; a failed report leaves no folder.
+    """
+    with StagedFolder(out, force=force, inputs=sources) as staged:
+        blocks = _report_blocks(sources, staged.path, allow_invalid)
+        (staged.path / "report.md").write_text(to_markdown(blocks), encoding="utf-8")
+        (staged.path / "report.html").write_text(to_html(blocks, "town audit report"), encoding="utf-8")
+        names = sorted(p.name for p in staged.path.iterdir())
+    return [out / name for name in names]
+
+
+def _report_blocks(sources: Sequence[str], out: Path, allow_invalid: bool) -> list[Block]:
+    """The report's blocks; the plots are written into `out`."""
     from verifier.db import build, is_database
 
-    out.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory() as scratch:
         if len(sources) == 1 and Path(sources[0]).is_file() and is_database(sources[0]):
             db = Path(sources[0])
         else:
             db = Path(scratch) / "audit.duckdb"
-            build(list(sources), db, progress=False)
+            build(list(sources), db, progress=False, allow_invalid=allow_invalid)
         con = duckdb.connect(str(db), read_only=True)
         try:
             totals = _fetch(con, "SELECT count(*) AS files, sum(routes) AS routes, sum(episodes) AS episodes "
@@ -358,6 +400,7 @@ def write_report(sources: Sequence[str], out: Path) -> list[Path]:
                 _heading("town audit report", 1),
                 _para(f"{totals['files']} trace file(s), {totals['routes'] or 0} routes, "
                       f"{totals['episodes'] or 0} episodes. Sources: {', '.join(sources)}."),  # fmt: skip
+                *verification_blocks(con),
                 *route_audit_blocks(con, out),
                 *success_blocks(con, out),
                 *paired_blocks(con, out),
@@ -365,6 +408,4 @@ def write_report(sources: Sequence[str], out: Path) -> list[Path]:
             ]
         finally:
             con.close()
-    (out / "report.md").write_text(to_markdown(blocks), encoding="utf-8")
-    (out / "report.html").write_text(to_html(blocks, "town audit report"), encoding="utf-8")
-    return sorted(out.iterdir())
+    return blocks

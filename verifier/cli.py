@@ -3,6 +3,7 @@
 Exit codes: 0 every property holds (warnings allowed), 1 a property is violated, 2 a trace is
 unreadable or malformed (what was read before the damage is still checked and reported),
 3 bad usage. The table goes to stdout; `--json FILE` and `--junit FILE` write reports.
+With `--trusted-key PUBFILE`, A1 checks each trace's signature `TRACE.sig.json` (`verifier.signatures`).
 """
 
 from __future__ import annotations
@@ -10,15 +11,22 @@ from __future__ import annotations
 import argparse
 import os
 from collections.abc import Iterator, Sequence
-from dataclasses import dataclass
 from multiprocessing import get_context
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-from schema.cli_support import Parser, run_guarded
-from schema.errors import DataError, TownError, UsageError
+from schema.cli_support import Parser, run_guarded, stdout_closed
+from schema.errors import UsageError
+from schema.outputs import check_file_output, distinct_outputs
 from schema.paths import trace_files
 from verifier.results import FileReport, overall_exit, render_table, write_json, write_junit
 from verifier.scan import check_file
+
+if TYPE_CHECKING:
+    from schema.signing import TrustedKeys
+
+# One file's work: path, recompute, memory, checkpoint, manifest.
+_Work = tuple[str, bool, str | None, str | None, str | None]
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -26,48 +34,50 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("paths", nargs="+", help="trace files, or folders searched recursively for *.mcap")
     p.add_argument("--json", metavar="FILE", help="write a machine-readable report ('-' for stdout)")
     p.add_argument("--junit", metavar="FILE", help="write JUnit XML for CI systems")
+    p.add_argument("--force", action="store_true", help="overwrite --json and --junit files that exist")
     p.add_argument("--jobs", type=int, default=1, help="check files in N parallel processes (default 1)")
     p.add_argument("--recompute", action="store_true", help="R1: rebuild the interface and re-run every route")
     p.add_argument("--memory", help="with --recompute: the memory file the trace was made with")
     p.add_argument("--checkpoint", help="with --recompute: the open_clip checkpoint the trace was made with")
     p.add_argument("--manifest", help="with --recompute: the task_prior manifest file the trace was made with")
+    p.add_argument("--trusted-key", action="append", metavar="PUBFILE",
+                   help="A1: a public key (PEM) whose signature TRACE.sig.json is trusted; repeatable")  # fmt: skip
+    p.add_argument("--require-signature", action="store_true",
+                   help="with --trusted-key: a trace without TRACE.sig.json violates A1")  # fmt: skip
 
 
-@dataclass(frozen=True)
-class _Failure:
-    """A worker's error, sent back as plain data (the error classes do not pickle)."""
-
-    usage: bool
-    message: str
-
-
-def _check_one(args: tuple[str, bool, str | None, str | None, str | None]) -> FileReport | _Failure:
+def _check_one(args: tuple[str, bool, str | None, str | None, str | None]) -> FileReport:
+    # A worker's TownError (a recompute input mismatch, ...) pickles: the pool re-raises it in the
+    # parent with its own class and fields.
     path, recompute, memory, checkpoint, manifest = args
-    try:
-        if not recompute:
-            return check_file(path)
-        from verifier.recompute import RecomputeInputs, Recomputer
+    if not recompute:
+        return check_file(path)
+    from verifier.recompute import RecomputeInputs, Recomputer
 
-        return check_file(path, Recomputer(RecomputeInputs(memory, checkpoint, manifest)))
-    except TownError as err:
-        return _Failure(isinstance(err, UsageError), str(err))
+    return check_file(path, Recomputer(RecomputeInputs(memory, checkpoint, manifest)))
 
 
-def _raise_failure(result: FileReport | _Failure) -> FileReport:
-    if isinstance(result, _Failure):
-        raise UsageError(result.message) if result.usage else DataError(result.message)
-    return result
+def _check_task(task: tuple[_Work, TrustedKeys | None, bool]) -> FileReport:
+    # The catalogue, then (with trusted keys) A1, in the same process: the file is hashed around its check.
+    work, trusted, require_signature = task
+    if trusted is None:
+        return _check_one(work)
+    from verifier.signatures import check_signed
+
+    return check_signed(work[0], trusted, require_signature, lambda: _check_one(work))
 
 
 def check_paths(files: Sequence[Path], jobs: int, *, recompute: bool = False, memory: str | None = None,
-                checkpoint: str | None = None, manifest: str | None = None) -> Iterator[FileReport]:  # fmt: skip
-    """Reports in file order; with jobs > 1, files are checked in parallel worker processes."""
-    work = [(str(f), recompute, memory, checkpoint, manifest) for f in files]
+                checkpoint: str | None = None, manifest: str | None = None, trusted: TrustedKeys | None = None,
+                require_signature: bool = False) -> Iterator[FileReport]:  # fmt: skip
+    """Reports in file order; with jobs > 1, files are checked in parallel worker processes.
+    With `trusted` keys, A1 is checked too (`verifier.signatures`)."""
+    work = [((str(f), recompute, memory, checkpoint, manifest), trusted, require_signature) for f in files]
     if jobs <= 1 or len(work) == 1:
-        yield from map(_raise_failure, map(_check_one, work))
+        yield from map(_check_task, work)
         return
     with get_context("spawn").Pool(min(jobs, len(work))) as pool:
-        yield from map(_raise_failure, pool.imap(_check_one, work))
+        yield from pool.imap(_check_task, work)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -76,9 +86,25 @@ def run(args: argparse.Namespace) -> int:
         raise UsageError(f"--jobs must be at least 1, got {args.jobs}")
     if not args.recompute and (args.memory or args.checkpoint or args.manifest):
         raise UsageError("--memory, --checkpoint and --manifest only apply with --recompute")
+    if args.require_signature and not args.trusted_key:
+        raise UsageError("--require-signature needs --trusted-key: the keys a signature must come from")
     files = trace_files(args.paths)
+    # Before the (possibly long) check: an existing report, a report over a trace, odd paths.
+    inputs = [*args.paths, *files, args.memory, args.checkpoint, args.manifest]
+    trusted = None
+    if args.trusted_key:
+        from schema.signing import load_trusted_keys, signature_path
+
+        trusted = load_trusted_keys(args.trusted_key)
+        inputs += [*args.trusted_key, *(signature_path(f) for f in files)]
+    json_out = None if args.json in (None, "-") else args.json
+    for out in (json_out, args.junit):
+        if out is not None:
+            check_file_output(out, force=args.force, inputs=inputs)
+    distinct_outputs(json_out, args.junit)
     reports = list(check_paths(files, args.jobs, recompute=args.recompute, memory=args.memory,
-                               checkpoint=args.checkpoint, manifest=args.manifest))  # fmt: skip
+                               checkpoint=args.checkpoint, manifest=args.manifest, trusted=trusted,
+                               require_signature=args.require_signature))  # fmt: skip
     print(render_table(reports))
     if args.json == "-":
         import json
@@ -87,9 +113,9 @@ def run(args: argparse.Namespace) -> int:
 
         print(json.dumps(to_json(reports), indent=1))
     elif args.json:
-        write_json(reports, args.json)
+        write_json(reports, args.json, force=args.force, inputs=inputs)
     if args.junit:
-        write_junit(reports, args.junit)
+        write_junit(reports, args.junit, force=args.force, inputs=inputs)
     return overall_exit(reports)
 
 
@@ -98,7 +124,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
     parser = Parser(prog="town-verify", description=__doc__.splitlines()[0])
     add_arguments(parser)
-    return run_guarded(run, parser.parse_args(argv), "town-verify")
+    try:
+        args = parser.parse_args(argv)
+    except BrokenPipeError:  # `town-verify --help | head`
+        return stdout_closed()
+    return run_guarded(run, args, "town-verify")
 
 
 if __name__ == "__main__":

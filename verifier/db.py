@@ -4,10 +4,16 @@
     columns, rows = query(Path("audit.duckdb"), "SELECT * FROM route_audit")
 
 Tables (`TABLES`, laid out in `verifier.db_schema`): `runs` (one row per trace file, keyed by
-the SHA-256 of its bytes), `routes`, `candidates`, `checks` (keyed by the route key file_sha256,
-run_id, route_id, seq), `episodes` and `steps` (keyed by file_sha256, run_id, episode_id), and
+the SHA-256 of its bytes, with its verification verdict), `routes` (keyed by file_sha256 and
+route_id, enforced), `candidates`, `checks` (keyed by the route key file_sha256, run_id, route_id,
+seq), `episodes` and `steps` (keyed by file_sha256, run_id, episode_id), `verify_findings`, and
 `loaded_files` (when and how fast each file was loaded). Views (`VIEWS`): `route_audit`,
-`sr_by_cell`, `paired_outcomes`.
+`sr_by_cell`, `paired_outcomes`, `unverified_traces`.
+
+Before a file is loaded, `verifier.scan.check_file` checks it (`verifier.db_verify`): a file with a
+violation is refused with `RejectedTraceError` unless `allow_invalid`, which loads it flagged
+(`runs.verified = false`, its findings in `verify_findings`). A route or episode id repeated in a
+file is loaded once. Verifying costs about as much as loading again (one more streaming pass).
 
 Loading streams each file with `schema.io.iter_trace` (so every row comes from a validated record),
 gathers rows in batches of about `BATCH_ROWS` and hands each batch to DuckDB's appender, which
@@ -24,11 +30,12 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import sys
 import tempfile
 import time
 from collections.abc import Callable, Iterator, Sequence
-from contextlib import contextmanager
+from contextlib import contextmanager, nullcontext
 from dataclasses import dataclass
 from multiprocessing import get_context
 from pathlib import Path
@@ -41,6 +48,7 @@ from tqdm import tqdm
 from schema.errors import DataError, TraceError, UsageError
 from schema.hashing import sha256_file
 from schema.io import iter_trace
+from schema.outputs import OutputError, OutputExistsError, StagedFile, StagedFolder, check_file_output, locked
 from schema.records import Episode, Route, RunHeader, Step
 
 # The layout is part of this module's API (db.TABLES, db.VIEWS, db.ROUTES, ...).
@@ -54,9 +62,14 @@ from verifier.db_schema import (  # noqa: F401
     RUNS,
     STEPS,
     TABLES,
+    VERIFY_FINDINGS,
     VIEWS,
     Table,
 )
+from verifier.db_verify import finding_rows, malformed_refusal, refusal, verdict
+from verifier.results import FileReport
+from verifier.route_ids import RouteIds
+from verifier.scan import check_file
 
 StrPath: TypeAlias = str | os.PathLike[str]
 Source: TypeAlias = StrPath | Sequence[StrPath]
@@ -91,6 +104,10 @@ class LoadError(DataError):
         super().__init__(f"{path}: {where}: {problem}; nothing of this file was loaded")
 
 
+class RejectedTraceError(LoadError):
+    """A trace `town verify` rejects, refused by the database unless invalid traces are allowed."""
+
+
 class SqlError(UsageError):
     """A query DuckDB refused (syntax, unknown table or column, a failed cast)."""
 
@@ -107,6 +124,11 @@ class LoadedFile:
     # Rows added to every table together (runs and loaded_files included).
     rows: int
     seconds: float
+    # Whether `town verify` found no violation in the file (False only with allow_invalid).
+    verified: bool = True
+    # Violations found, and repeated route or episode records the loader dropped.
+    violations: int = 0
+    dropped: int = 0
 
 
 @dataclass(frozen=True)
@@ -138,13 +160,19 @@ class BuildResult:
         """Rows added by this build, all tables together."""
         return sum(f.rows for f in self.loaded)
 
+    @property
+    def unverified(self) -> tuple[LoadedFile, ...]:
+        """Files this build loaded although the verifier rejects them (allow_invalid)."""
+        return tuple(f for f in self.loaded if not f.verified)
+
 
 # ---------------------------------------------------------------------------------------------
 # Record -> rows
 # ---------------------------------------------------------------------------------------------
 
 
-def _run_row(header: RunHeader, sha: str, path: str, counts: tuple[int, int, int]) -> Row:
+def _run_row(header: RunHeader, sha: str, path: str, counts: tuple[int, int, int],
+             checked: tuple[bool, int, int]) -> Row:  # fmt: skip
     c, enc, mem, adm, pol = header.coefficients, header.encoder, header.memory, header.admission, header.policy
     return (
         sha, path, header.run_id, header.shard, header.schema_version, header.software_version, header.method,
@@ -153,7 +181,7 @@ def _run_row(header: RunHeader, sha: str, path: str, counts: tuple[int, int, int
         enc.encoder_id if enc else None, enc.weights_sha256 if enc else None, enc.dim if enc else None,
         mem.sha256 if mem else None, mem.entries if mem else None, mem.source if mem else None,
         adm.gate, adm.manifest_name, adm.manifest_sha256, pol.policy_id if pol else None,
-        pol.parameter_sha256 if pol else None, header.mujoco_version, header.created_unix_ns, *counts,
+        pol.parameter_sha256 if pol else None, header.mujoco_version, header.created_unix_ns, *counts, *checked,
     )  # fmt: skip
 
 
@@ -253,19 +281,45 @@ class _Counts:
     rows: int
     records: int
     seconds: float
+    verified: bool = True
+    violations: int = 0
+    dropped: int = 0
+
+    def loaded(self, path: str, sha: str) -> LoadedFile:
+        """The `LoadedFile` these counts describe."""
+        return LoadedFile(path, sha, self.routes, self.steps, self.episodes, self.rows, self.seconds,
+                          verified=self.verified, violations=self.violations, dropped=self.dropped)  # fmt: skip
 
 
-def _load_file(con: duckdb.DuckDBPyConnection, path: Path, sha: str, batch_rows: int,
-               on_routes: Callable[[int], object] | None = None) -> _Counts:  # fmt: skip
-    """Insert every record of one trace inside the caller's open transaction on `con`.
+def _verify(path: Path, allow_invalid: bool) -> FileReport:
+    """`town verify`'s report on `path`; `RejectedTraceError` for a violation unless `allow_invalid`.
+
+    A malformed file is left to the loader, whose reader names the damage precisely.
+    """
+    report = check_file(path)
+    refused = None if allow_invalid else refusal(report)
+    if refused is not None:
+        raise RejectedTraceError(str(path), *refused)
+    return report
+
+
+def _load_file(con: duckdb.DuckDBPyConnection, path: Path, sha: str, batch_rows: int, report: FileReport,
+               allow_invalid: bool, on_routes: Callable[[int], object] | None = None) -> _Counts:  # fmt: skip
+    """Insert every record of one trace inside the caller's open transaction on `con`, with the
+    verifier's `report` on it (`runs.verified`, `verify_findings`).
 
     Raises the `TraceError` of `iter_trace` at the first damage, and `LoadError` when the database
-    refuses a value; the caller rolls back.
+    refuses a value; the caller rolls back. A route or episode id logged a second time is not
+    loaded again (the verifier's S1 or I2 names it; the loader adds a finding), so that it cannot
+    count twice.
     """
     started = time.perf_counter()
     header: RunHeader | None = None
     batch: _Batch | None = None
     routes = steps = episodes = rows = records = pending = 0
+    # Ids loaded so far (route ids in near-constant memory) and the repeats left out.
+    route_ids, episode_ids = RouteIds(), set()
+    dropped: list[tuple[str, str | None, str]] = []
     # Positions (as iter_trace counts records) of the first and last record in the batch.
     first = last = 0
 
@@ -293,6 +347,9 @@ def _load_file(con: duckdb.DuckDBPyConnection, path: Path, sha: str, batch_rows:
         last = records - 1
         first = first or last
         if isinstance(record, Route):
+            if route_ids.add(record.route_id):
+                dropped.append(("S1", record.route_id, f"record {last} repeats route {record.route_id}; not loaded"))
+                continue
             batch.add_route(record)
             routes += 1
             pending += 1
@@ -300,22 +357,36 @@ def _load_file(con: duckdb.DuckDBPyConnection, path: Path, sha: str, batch_rows:
             batch.add_step(record)
             steps += 1
         else:
+            if record.episode_id in episode_ids:
+                repeat = f"record {last} repeats episode {record.episode_id}; not loaded"
+                dropped.append(("I2", record.route_id, repeat))
+                continue
+            episode_ids.add(record.episode_id)
             batch.add_episode(record)
             episodes += 1
         if batch.size >= batch_rows:
             flush()
     assert header is not None and batch is not None  # iter_trace raises on a trace without them
     flush()
+    refused = None if allow_invalid else malformed_refusal(report)
+    if refused is not None:
+        raise RejectedTraceError(str(path), *refused)
+    checked = verdict(report)
+    findings = finding_rows(sha, report, dropped)
     resolved = str(path.resolve())
     seconds = time.perf_counter() - started
     try:
         con.execute(f"INSERT INTO runs VALUES ({', '.join('?' * len(RUNS.columns))})",
-                    _run_row(header, sha, resolved, (routes, steps, episodes)))  # fmt: skip
+                    _run_row(header, sha, resolved, (routes, steps, episodes), checked))  # fmt: skip
         con.execute("INSERT INTO loaded_files VALUES (?, ?, ?, ?, ?, ?)",
                     (sha, resolved, path.stat().st_size, records, time.time_ns(), seconds))  # fmt: skip
+        if findings:
+            _insert(con, VERIFY_FINDINGS, findings)
     except _INSERT_ERRORS as err:
         raise LoadError(str(path), "record 0 (run header)", f"rejected by the database: {_one_line(err)}") from err
-    return _Counts(routes, steps, episodes, rows + 2, records, seconds)
+    verified, violations, _ = checked
+    return _Counts(routes, steps, episodes, rows + 2 + len(findings), records, seconds, verified, violations,
+                   len(dropped))  # fmt: skip
 
 
 # ---------------------------------------------------------------------------------------------
@@ -336,9 +407,15 @@ def _one_line(err: BaseException) -> str:
     return " ".join(line.strip() for line in head.splitlines() if line.strip())
 
 
-def _connect(path: str, *, read_only: bool = False) -> duckdb.DuckDBPyConnection:
+# A connection that runs a user's SQL: no file system (COPY TO, read_csv, ATTACH, EXPORT,
+# INSTALL/LOAD) and no way to turn that back on.
+_Config: TypeAlias = dict[str, str | bool | int | float | list[str]]
+_LOCKED_DOWN: _Config = {"enable_external_access": False, "lock_configuration": True}
+
+
+def _connect(path: str, *, read_only: bool = False, config: _Config | None = None) -> duckdb.DuckDBPyConnection:
     try:
-        return duckdb.connect(path, read_only=read_only)
+        return duckdb.connect(path, read_only=read_only, config=config or {})
     except duckdb.Error as err:
         raise AuditDatabaseError(path, f"cannot open as a DuckDB database: {_one_line(err)}") from err
 
@@ -395,26 +472,30 @@ def _hash(path: Path) -> str:
         raise LoadError(str(path), "file", f"unreadable: {err.strerror or err}") from err
 
 
+def _load_error(err: TraceError | LoadError | OSError, path: str, committed: tuple[LoadedFile, ...]) -> LoadError:
+    """The `LoadError` that stops a build at file `path`, naming the files committed before it."""
+    if isinstance(err, OSError):
+        return LoadError(path, "file", f"unreadable: {err.strerror or err}", committed)
+    kind = type(err) if isinstance(err, LoadError) else LoadError  # a RejectedTraceError stays one
+    return kind(err.path, err.where, err.problem, committed)
+
+
 def _load_direct(con: duckdb.DuckDBPyConnection, path: Path, sha: str, batch_rows: int,
-                 on_routes: Callable[[int], object], committed: tuple[LoadedFile, ...]) -> LoadedFile:  # fmt: skip
-    """Load one file in its own transaction on `con`."""
+                 on_routes: Callable[[int], object], committed: tuple[LoadedFile, ...],
+                 allow_invalid: bool) -> LoadedFile:  # fmt: skip
+    """Verify one file, then load it in its own transaction on `con`."""
     con.begin()
     try:
-        counts = _load_file(con, path, sha, batch_rows, on_routes)
+        report = _verify(path, allow_invalid)
+        counts = _load_file(con, path, sha, batch_rows, report, allow_invalid, on_routes)
         con.commit()
-    except TraceError as err:
+    except (TraceError, LoadError, OSError) as err:
         con.rollback()
-        raise LoadError(err.path, err.where, err.problem, committed) from err
-    except LoadError as err:
-        con.rollback()
-        raise LoadError(err.path, err.where, err.problem, committed) from err
-    except OSError as err:
-        con.rollback()
-        raise LoadError(str(path), "file", f"unreadable: {err.strerror or err}", committed) from err
+        raise _load_error(err, str(path), committed) from err
     except BaseException:
         con.rollback()
         raise
-    return LoadedFile(str(path), sha, counts.routes, counts.steps, counts.episodes, counts.rows, counts.seconds)
+    return counts.loaded(str(path), sha)
 
 
 @dataclass(frozen=True)
@@ -423,30 +504,22 @@ class _StageJob:
     sha: str
     stage: str
     batch_rows: int
+    allow_invalid: bool = False
 
 
-@dataclass(frozen=True)
-class _StageFailure:
-    """A worker's failure as plain data (the error classes do not pickle)."""
+def _stage(job: _StageJob) -> _Counts:
+    """Worker: load one file into a fresh staging database of its own.
 
-    path: str
-    where: str
-    problem: str
-
-
-def _stage(job: _StageJob) -> _Counts | _StageFailure:
-    """Worker: load one file into a fresh staging database of its own."""
+    Its errors (`TraceError`, `LoadError`, `OSError`) pickle: the pool re-raises them in the parent.
+    """
+    report = _verify(Path(job.path), job.allow_invalid)
     con = duckdb.connect(job.stage, config={"threads": 1})
     try:
         _prepare(con, job.stage, views=False, enforce=False)
         con.begin()
-        counts = _load_file(con, Path(job.path), job.sha, job.batch_rows)
+        counts = _load_file(con, Path(job.path), job.sha, job.batch_rows, report, job.allow_invalid)
         con.commit()
         return counts
-    except (TraceError, LoadError) as err:
-        return _StageFailure(err.path, err.where, err.problem)
-    except OSError as err:
-        return _StageFailure(job.path, "file", f"unreadable: {err.strerror or err}")
     finally:
         con.close()
 
@@ -471,26 +544,31 @@ def _merge(con: duckdb.DuckDBPyConnection, job: _StageJob, counts: _Counts,
     finally:
         con.execute(f"DETACH {_STAGE}")
         Path(job.stage).unlink(missing_ok=True)
-    return LoadedFile(job.path, job.sha, counts.routes, counts.steps, counts.episodes, counts.rows, counts.seconds)
+    return counts.loaded(job.path, job.sha)
 
 
 def _load_parallel(con: duckdb.DuckDBPyConnection, todo: list[tuple[Path, str]], jobs: int, batch_rows: int,
-                   bar: tqdm[Any], loaded: list[LoadedFile], stage_dir: str | None) -> None:  # fmt: skip
+                   bar: tqdm[Any], loaded: list[LoadedFile], stage_dir: str | None,
+                   allow_invalid: bool) -> None:  # fmt: skip
     with tempfile.TemporaryDirectory(prefix="town-db-stage-", dir=stage_dir) as folder:
         work = [
-            _StageJob(str(p), sha, os.path.join(folder, f"{i}.duckdb"), batch_rows) for i, (p, sha) in enumerate(todo)
+            _StageJob(str(p), sha, os.path.join(folder, f"{i}.duckdb"), batch_rows, allow_invalid)
+            for i, (p, sha) in enumerate(todo)
         ]
         # The pool's exit terminates the workers, so a failure stops the files still staging.
         with get_context("spawn").Pool(min(jobs, len(work))) as pool:
-            for job, result in zip(work, pool.imap(_stage, work), strict=True):
-                if isinstance(result, _StageFailure):
-                    raise LoadError(result.path, result.where, result.problem, tuple(loaded))
-                loaded.append(_merge(con, job, result, tuple(loaded)))
-                bar.update(result.routes)
+            results = pool.imap(_stage, work)
+            for job in work:
+                try:
+                    counts = next(results)
+                except (TraceError, LoadError, OSError) as err:
+                    raise _load_error(err, job.path, tuple(loaded)) from err
+                loaded.append(_merge(con, job, counts, tuple(loaded)))
+                bar.update(counts.routes)
 
 
 def _build_into(con: duckdb.DuckDBPyConnection, where: str, paths: Source, *, progress: bool, jobs: int,
-                batch_rows: int, stage_dir: str | None) -> BuildResult:  # fmt: skip
+                batch_rows: int, stage_dir: str | None, allow_invalid: bool = False) -> BuildResult:  # fmt: skip
     from schema.paths import trace_files
 
     if jobs < 1:
@@ -512,9 +590,9 @@ def _build_into(con: duckdb.DuckDBPyConnection, where: str, paths: Source, *, pr
     with tqdm(desc="loading traces", unit=" routes", disable=None if progress else True, file=sys.stderr) as bar:
         if jobs == 1 or len(todo) < 2:
             for path, sha in todo:
-                loaded.append(_load_direct(con, path, sha, batch_rows, bar.update, tuple(loaded)))
+                loaded.append(_load_direct(con, path, sha, batch_rows, bar.update, tuple(loaded), allow_invalid))
         else:
-            _load_parallel(con, todo, jobs, batch_rows, bar, loaded, stage_dir)
+            _load_parallel(con, todo, jobs, batch_rows, bar, loaded, stage_dir, allow_invalid)
     return BuildResult(where, tuple(loaded), tuple(skipped), time.perf_counter() - started)
 
 
@@ -525,7 +603,7 @@ def _as_list(source: Source) -> list[StrPath]:
 
 
 def build(paths: Source, out: Path, *, progress: bool = True, jobs: int = 1,
-          batch_rows: int = BATCH_ROWS) -> BuildResult:  # fmt: skip
+          batch_rows: int = BATCH_ROWS, allow_invalid: bool = False) -> BuildResult:  # fmt: skip
     """Load trace files (and folders, searched recursively for *.mcap) into the database file `out`.
 
     Creates `out` if needed. A file whose SHA-256 is already in `runs` is skipped (`result.skipped`).
@@ -534,17 +612,80 @@ def build(paths: Source, out: Path, *, progress: bool = True, jobs: int = 1,
     files loaded before it (in this build or earlier) stay committed. `jobs > 1` loads files in
     parallel worker processes (committed in the given order all the same). Progress goes to stderr
     when `progress` and stderr is a terminal. Raises `UsageError` for a missing path or no traces.
+
+    Every file is checked by the verifier first (`verifier.scan.check_file`): one with a violation
+    stops the build with `RejectedTraceError` (a `LoadError`) naming its first property, unless
+    `allow_invalid`, which loads it with `runs.verified = false` and its findings in
+    `verify_findings` (`result.unverified` lists such files). A route or episode logged twice is
+    loaded once.
+
+    Evidence: the build runs on a copy beside `out` (`schema.outputs.StagedFile`), moved into
+    place when it ends, so a killed build leaves `out` byte-identical and a failed first build
+    leaves no file. An existing `out` must be a DuckDB database (it is extended, never replaced);
+    `out` must not be one of `paths`; a second build of the same `out` while one runs stops at
+    once. All three are `OutputError`s (usage errors).
     """
     out = Path(out)
-    con = _connect(str(out))
+    check_file_output(out, force=True, inputs=[os.fspath(p) for p in _as_list(paths)])
+    existed = out.exists()
+    if existed and not is_database(out):
+        raise OutputError(out, "exists and is not a DuckDB database; will not replace it")
+    with locked(out) if existed else nullcontext():
+        staged = StagedFile(out, force=existed, fresh_name=True)
+        try:
+            if existed:
+                _copy_database(out, staged.path)
+            result = _build_staged(staged.path, str(out), paths, progress=progress, jobs=jobs, batch_rows=batch_rows,
+                                   allow_invalid=allow_invalid)  # fmt: skip
+        except LoadError as err:
+            # The files committed before the bad one stay loaded, as the error says.
+            if err.committed:
+                _publish_database(staged, existed)
+            else:
+                staged.discard()
+            raise
+        except BaseException:
+            staged.discard()
+            raise
+        _publish_database(staged, existed)
+    return result
+
+
+def _build_staged(path: Path, where: str, paths: Source, *, progress: bool, jobs: int,
+                  batch_rows: int, allow_invalid: bool) -> BuildResult:  # fmt: skip
+    con = _connect(str(path))
     try:
-        result = _build_into(con, str(out), paths, progress=progress, jobs=jobs, batch_rows=batch_rows,
-                             stage_dir=str(out.resolve().parent))  # fmt: skip
-        # Fold the write-ahead log into the file, so that its size is the database's.
+        try:
+            result = _build_into(con, where, paths, progress=progress, jobs=jobs, batch_rows=batch_rows,
+                                 stage_dir=str(Path(where).resolve().parent), allow_invalid=allow_invalid)  # fmt: skip
+        except LoadError:
+            con.execute("CHECKPOINT")  # the files before the bad one are committed and kept
+            raise
+        # Fold the write-ahead log into the file: only the file is moved into place.
         con.execute("CHECKPOINT")
+        return result
     finally:
         con.close()
-    return result
+
+
+def _copy_database(src: Path, dst: Path) -> None:
+    """Copy the audit database `src` to `dst`, its write-ahead log folded in first (by DuckDB itself)."""
+    if Path(f"{src}.wal").exists():
+        _connect(str(src)).close()  # opening replays the log; closing checkpoints it into the file
+    try:
+        shutil.copyfile(src, dst)
+    except OSError as err:
+        raise AuditDatabaseError(str(src), f"cannot copy it to extend it: {err.strerror or err}") from err
+
+
+def _publish_database(staged: StagedFile, existed: bool) -> None:
+    if Path(f"{staged.path}.wal").exists():  # never: CHECKPOINT folded it in; moving the file alone would lose it
+        staged.discard()
+        raise AuditDatabaseError(str(staged.dest), "the new database kept a write-ahead log; nothing was changed")
+    try:
+        staged.commit()
+    except OutputExistsError:
+        raise OutputError(staged.dest, "was created by another build meanwhile; run again to extend it") from None
 
 
 # ---------------------------------------------------------------------------------------------
@@ -553,9 +694,15 @@ def build(paths: Source, out: Path, *, progress: bool = True, jobs: int = 1,
 
 
 @contextmanager
-def connect(source: Source, *, progress: bool = False, jobs: int = 1) -> Iterator[duckdb.DuckDBPyConnection]:
+def connect(source: Source, *, progress: bool = False, jobs: int = 1,
+            allow_invalid: bool = False) -> Iterator[duckdb.DuckDBPyConnection]:  # fmt: skip
     """A connection to `source`: one audit database (opened read-only), or trace files and folders
-    (loaded into a fresh in-memory database, with the errors of `build`)."""
+    (loaded into a fresh in-memory database, with the errors of `build`: a trace the verifier
+    rejects is refused unless `allow_invalid`; a database says in `runs.verified` what it holds).
+
+    Either way the connection has no file-system access (`enable_external_access = false`: no
+    COPY TO, read_csv, ATTACH of a file, EXPORT, INSTALL or LOAD) and its configuration is locked,
+    so a query over an audit cannot touch the file system; such a query fails with `SqlError`."""
     items = _as_list(source)
     named_db = [p for p in items if is_database(p) or (Path(p).suffix == ".duckdb" and Path(p).is_file())]
     if named_db:
@@ -564,11 +711,15 @@ def connect(source: Source, *, progress: bool = False, jobs: int = 1) -> Iterato
         db = os.fspath(named_db[0])
         if not is_database(db):
             raise AuditDatabaseError(db, "not a DuckDB database")
-        con = _connect(db, read_only=True)
+        con = _connect(db, read_only=True, config=_LOCKED_DOWN)
     else:
         con = duckdb.connect(":memory:")
         try:
-            _build_into(con, ":memory:", items, progress=progress, jobs=jobs, batch_rows=BATCH_ROWS, stage_dir=None)
+            _build_into(con, ":memory:", items, progress=progress, jobs=jobs, batch_rows=BATCH_ROWS, stage_dir=None,
+                        allow_invalid=allow_invalid)  # fmt: skip
+            # Loaded by our own code; from here on the connection runs the caller's SQL.
+            for name, value in _LOCKED_DOWN.items():
+                con.execute(f"SET {name} = {str(value).lower()}")
         except BaseException:
             con.close()
             raise
@@ -602,10 +753,20 @@ def describe_connection(con: duckdb.DuckDBPyConnection) -> list[tuple[str, list[
     return [(n, found[n]) for n in names]
 
 
-def query(source: Source, sql: str) -> tuple[list[str], list[Row]]:
+def query(source: Source, sql: str, *, allow_invalid: bool = False) -> tuple[list[str], list[Row]]:
     """Run `sql` against one `.duckdb` audit database or trace files/folders (loaded in memory)."""
-    with connect(source) as con:
+    with connect(source, allow_invalid=allow_invalid) as con:
         return run_query(con, sql)
+
+
+def unverified_files(con: duckdb.DuckDBPyConnection) -> list[tuple[str, str | None, str | None]] | None:
+    """(path, first property, first reason) of every loaded file that failed verification; None for a
+    database built before files were verified on load (it has no `unverified_traces` view)."""
+    try:
+        found = con.execute("SELECT path, first_property, first_reason FROM unverified_traces").fetchall()
+    except duckdb.CatalogException:
+        return None
+    return [(path, prop, reason) for path, prop, reason in found]
 
 
 def describe(source: Source) -> list[tuple[str, list[tuple[str, str]]]]:
@@ -614,25 +775,29 @@ def describe(source: Source) -> list[tuple[str, list[tuple[str, str]]]]:
         return describe_connection(con)
 
 
-def export_parquet(db: Path, out_dir: Path) -> list[Path]:
-    """Write every table of the audit database `db` to `out_dir/<table>.parquet` (zstd); returns the files."""
+def export_parquet(db: Path, out_dir: Path, *, force: bool = False) -> list[Path]:
+    """Write every table of the audit database `db` to `out_dir/<table>.parquet` (zstd); returns the files.
+
+    The folder is written beside `out_dir` and renamed into place when complete
+    (`schema.outputs.StagedFolder`): an existing non-empty `out_dir` is replaced only with `force`,
+    and a failed export leaves no folder. The export has its own connection (not `connect`'s,
+    which cannot write files).
+    """
     db = Path(db)
     if not is_database(db):
         raise AuditDatabaseError(str(db), "not a DuckDB database")
     out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    written = []
-    con = _connect(str(db), read_only=True)
-    try:
-        for table in TABLES:
-            target = out_dir / f"{table.name}.parquet"
-            con.execute(f"COPY {table.name} TO {_sql_string(str(target))} (FORMAT parquet, COMPRESSION zstd)")
-            written.append(target)
-    except duckdb.Error as err:
-        raise AuditDatabaseError(str(db), f"cannot export: {_one_line(err)}") from err
-    finally:
-        con.close()
-    return written
+    with StagedFolder(out_dir, force=force, inputs=(db,)) as staged:
+        con = _connect(str(db), read_only=True)
+        try:
+            for table in TABLES:
+                target = staged.path / f"{table.name}.parquet"
+                con.execute(f"COPY {table.name} TO {_sql_string(str(target))} (FORMAT parquet, COMPRESSION zstd)")
+        except duckdb.Error as err:
+            raise AuditDatabaseError(str(db), f"cannot export: {_one_line(err)}") from err
+        finally:
+            con.close()
+    return [out_dir / f"{table.name}.parquet" for table in TABLES]
 
 
 __all__ = [
@@ -643,6 +808,7 @@ __all__ = [
     "BuildResult",
     "LoadError",
     "LoadedFile",
+    "RejectedTraceError",
     "SkippedFile",
     "SqlError",
     "Table",
@@ -654,4 +820,5 @@ __all__ = [
     "is_database",
     "query",
     "run_query",
+    "unverified_files",
 ]

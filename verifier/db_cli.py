@@ -5,8 +5,16 @@
     town sql audit.duckdb "SELECT * FROM route_audit"        # or trace files/folders, loaded in memory
     town sql traces/                                         # no query: the tables and views, with columns
 
-Exit codes: 0 done, 2 a trace or database file is malformed or unreadable (for `build`, the files
-before it stay loaded), 3 bad usage, including a query DuckDB refuses (its message, on one line).
+Exit codes: 0 done, 2 a trace or database file is malformed or unreadable, or a trace the verifier
+rejects (for `build`, the files before it stay loaded), 3 bad usage, including a query DuckDB
+refuses (its message, on one line). `--allow-invalid` loads rejected traces instead, flagged
+(`runs.verified`, the `verify_findings` table, the `unverified_traces` view); `build` marks them
+UNVERIFIED and `sql` warns on stderr when its source holds any.
+
+`town sql` runs the query on a connection without file-system access and with its configuration
+locked: `COPY ... TO`, `read_csv('/etc/passwd')`, `ATTACH` of a file, `EXPORT`, `INSTALL` and
+`LOAD` are refused by DuckDB, which is the caller's query failing: exit 3. `build` and `export`
+write through their own connections, by the rules of `schema.outputs`.
 """
 
 from __future__ import annotations
@@ -30,6 +38,8 @@ FORMATS = ("table", "csv", "json")
 # What a trailing positional argument that names no existing path must look like to be read as a
 # path anyway (and so reported as missing) rather than as the query.
 _PATH_SUFFIXES = (".mcap", ".duckdb")
+_ALLOW_INVALID_HELP = ("load traces the verifier rejects, flagged unverified (runs.verified, verify_findings);"
+                       " without it such a trace stops the load, exit 2")  # fmt: skip
 
 
 def add_db_arguments(p: argparse.ArgumentParser) -> None:
@@ -40,9 +50,11 @@ def add_db_arguments(p: argparse.ArgumentParser) -> None:
     build.add_argument("--out", default="audit.duckdb", help="database file to create or extend (default: %(default)s)")
     build.add_argument("--jobs", type=int, default=1, help="load files in N parallel processes (default 1)")
     build.add_argument("--quiet", action="store_true", help="no progress bar and no per-file lines")
+    build.add_argument("--allow-invalid", action="store_true", help=_ALLOW_INVALID_HELP)
     export = sub.add_parser("export", help="write every table of an audit database as Parquet")
     export.add_argument("db", metavar="DB", help="the audit database (.duckdb)")
     export.add_argument("--parquet", required=True, metavar="DIR", help="folder for <table>.parquet files")
+    export.add_argument("--force", action="store_true", help="replace --parquet if it exists and is not empty")
 
 
 def add_sql_arguments(p: argparse.ArgumentParser) -> None:
@@ -51,6 +63,7 @@ def add_sql_arguments(p: argparse.ArgumentParser) -> None:
                    help="one .duckdb database, or trace files and folders; then optionally one SQL query")  # fmt: skip
     p.add_argument("--format", choices=FORMATS, default="table", help="output format (default: %(default)s)")
     p.add_argument("--jobs", type=int, default=1, help="load traces in N parallel processes (default 1)")
+    p.add_argument("--allow-invalid", action="store_true", help=_ALLOW_INVALID_HELP)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -59,10 +72,12 @@ def add_sql_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def _build(args: argparse.Namespace) -> int:
-    result = db.build(args.paths, Path(args.out), progress=not args.quiet, jobs=args.jobs)
+    result = db.build(args.paths, Path(args.out), progress=not args.quiet, jobs=args.jobs,
+                      allow_invalid=args.allow_invalid)  # fmt: skip
     if not args.quiet:
         for f in result.loaded:
-            print(f"loaded  {f.path}: {f.routes:,} routes, {f.steps:,} steps, {f.episodes:,} episodes")
+            flag = "" if f.verified else f" (UNVERIFIED: {f.violations:,} violation(s), see unverified_traces)"
+            print(f"loaded  {f.path}: {f.routes:,} routes, {f.steps:,} steps, {f.episodes:,} episodes{flag}")
         for s in result.skipped:
             print(f"skipped {s.path}: already loaded (sha256 {s.sha256[:12]}, as {s.loaded_as})")
     rate = result.routes / result.seconds if result.seconds > 0 else 0.0
@@ -73,7 +88,7 @@ def _build(args: argparse.Namespace) -> int:
 
 
 def _export(args: argparse.Namespace) -> int:
-    for path in db.export_parquet(Path(args.db), Path(args.parquet)):
+    for path in db.export_parquet(Path(args.db), Path(args.parquet), force=args.force):
         print(path)
     return EXIT_OK
 
@@ -175,7 +190,15 @@ def run_sql(args: argparse.Namespace) -> int:
     if args.jobs < 1:
         raise UsageError(f"--jobs must be at least 1, got {args.jobs}")
     sources, sql = split_sources(args.args)
-    with db.connect(sources, progress=True, jobs=args.jobs) as con:
+    with db.connect(sources, progress=True, jobs=args.jobs, allow_invalid=args.allow_invalid) as con:
+        unverified = db.unverified_files(con)
+        if unverified is None:
+            print("town sql: warning: this database predates verification on load; its traces may not verify",
+                  file=sys.stderr)  # fmt: skip
+        elif unverified:
+            print(f"town sql: warning: {len(unverified)} trace file(s) failed verification and are included,"
+                  f" first {unverified[0][0]} ({unverified[0][1]}); filter on runs.verified or see unverified_traces",
+                  file=sys.stderr)  # fmt: skip
         if sql is None:
             print(_describe(con, args.format))
         else:

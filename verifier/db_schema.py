@@ -18,8 +18,10 @@ class Table(NamedTuple):
     name: str
     columns: tuple[tuple[str, str], ...]
     key: tuple[str, ...]
-    # Whether the key is enforced (an index costs load time; the route and step keys are unique by
-    # construction of `seq`, which the verifier checks).
+    # Whether the key is enforced (an index costs load time). The route key is: a route logged twice
+    # must not count twice (the loader drops repeats of a file it loads with --allow-invalid, and the
+    # key refuses what would slip past it); the step key is unique by construction of `seq`, which
+    # the verifier checks before loading.
     enforced: bool = False
 
 
@@ -34,6 +36,9 @@ RUNS = Table("runs", (
     ("admission_gate", "VARCHAR"), ("manifest_name", "VARCHAR"), ("manifest_sha256", "VARCHAR"),
     ("policy_id", "VARCHAR"), ("policy_sha256", "VARCHAR"), ("mujoco_version", "VARCHAR"),
     ("created_unix_ns", "BIGINT"), ("routes", "BIGINT"), ("steps", "BIGINT"), ("episodes", "BIGINT"),
+    # `town verify` on the file before it was loaded: verified = no violation (warnings allowed);
+    # false only for files loaded with --allow-invalid. Violations and warnings are complete counts.
+    ("verified", "BOOLEAN"), ("violations", "BIGINT"), ("warnings", "BIGINT"),
 ), ("file_sha256",), enforced=True)  # fmt: skip
 ROUTES = Table("routes", (
     *_ROUTE_KEY, ("input_id", "VARCHAR"), ("label", "VARCHAR"), ("method", "VARCHAR"), ("instruction", "VARCHAR"),
@@ -48,7 +53,7 @@ ROUTES = Table("routes", (
     ("retrievals", "INTEGER"), ("scores", "INTEGER"), ("checks", "INTEGER"), ("renders", "INTEGER"),
     ("resolutions", "INTEGER"), ("parse_ns", "BIGINT"), ("encode_ns", "BIGINT"), ("retrieve_ns", "BIGINT"),
     ("score_ns", "BIGINT"), ("check_ns", "BIGINT"), ("render_ns", "BIGINT"),
-), tuple(c for c, _ in _ROUTE_KEY))  # fmt: skip
+), ("file_sha256", "route_id"), enforced=True)  # fmt: skip
 CANDIDATES = Table("candidates", (
     *_ROUTE_KEY, ("clip_rank", "INTEGER"), ("order_rank", "INTEGER"), ("entry_id", "VARCHAR"),
     ("similarity", "DOUBLE"), ("ctx_object", "VARCHAR"), ("ctx_relation", "VARCHAR"), ("ctx_target", "VARCHAR"),
@@ -69,15 +74,24 @@ STEPS = Table("steps", (
     ("state_sha256", "VARCHAR"), ("generator", "VARCHAR"), ("generator_sha256", "VARCHAR"), ("action", "DOUBLE[]"),
     ("proprio", "DOUBLE[]"),
 ), (*(c for c, _ in _EPISODE_KEY), "t"))  # fmt: skip
+# What `town verify` found in each loaded file, in its report's order (property, then offender): the
+# first MAX_OFFENDERS offenders per property and file (runs.violations / warnings count them all),
+# plus the loader's own findings ("loader: ..." reasons, such as a repeated route it dropped).
+VERIFY_FINDINGS = Table("verify_findings", (
+    ("file_sha256", "VARCHAR"), ("position", "INTEGER"), ("property_id", "VARCHAR"), ("route_id", "VARCHAR"),
+    ("warning", "BOOLEAN"), ("reason", "VARCHAR"),
+), ("file_sha256", "position"))  # fmt: skip
 LOADED_FILES = Table("loaded_files", (
     ("file_sha256", "VARCHAR"), ("path", "VARCHAR"), ("bytes", "BIGINT"), ("records", "BIGINT"),
     ("loaded_unix_ns", "BIGINT"), ("load_seconds", "DOUBLE"),
 ), ("file_sha256",), enforced=True)  # fmt: skip
-TABLES = (RUNS, ROUTES, CANDIDATES, CHECKS, EPISODES, STEPS, LOADED_FILES)
+TABLES = (RUNS, ROUTES, CANDIDATES, CHECKS, EPISODES, STEPS, VERIFY_FINDINGS, LOADED_FILES)
 # Tables whose rows come from a file's records, in the order a staged file is copied.
 _BODY_TABLES = (ROUTES, CANDIDATES, CHECKS, EPISODES, STEPS)
 
-# Exact-Base restorations compare the logged hashes (the verifier's I1 also recomputes P(l)).
+# Exact-Base restorations compare the logged hashes (the verifier's I1 also recomputes P(l)). Every
+# view says how much of it comes from files that failed verification (loaded with --allow-invalid):
+# filter on runs.verified, or read `unverified_traces`.
 VIEWS = {
     "route_audit": """
 SELECT r.method, u.profile, r.state, count(DISTINCT r.file_sha256) AS files, count(*) AS routes,
@@ -86,27 +100,39 @@ SELECT r.method, u.profile, r.state, count(DISTINCT r.file_sha256) AS files, cou
   count(*) FILTER (WHERE r.state <> 'authorized' AND r.resolved_prompt_sha256 <> r.base_prompt_sha256)
     AS base_mismatches,
   count(*) FILTER (WHERE r.state = 'authorized' AND r.signature_preserved) AS authorized_signature_kept,
-  count(*) FILTER (WHERE r.state = 'authorized' AND NOT r.signature_preserved) AS authorized_signature_changed
+  count(*) FILTER (WHERE r.state = 'authorized' AND NOT r.signature_preserved) AS authorized_signature_changed,
+  count(DISTINCT r.file_sha256) FILTER (WHERE NOT u.verified) AS unverified_files,
+  count(*) FILTER (WHERE NOT u.verified) AS unverified_routes
 FROM routes r JOIN runs u USING (file_sha256)
 GROUP BY r.method, u.profile, r.state
 ORDER BY r.method, u.profile, r.state""",
     "sr_by_cell": """
 SELECT u.method, u.profile, e.suite, e.axis, e.cell, count(*) AS episodes, count(e.success) AS judged,
   count(*) FILTER (WHERE e.success) AS successes,
-  count(*) FILTER (WHERE e.success) / nullif(count(e.success), 0) AS success_rate
+  count(*) FILTER (WHERE e.success) / nullif(count(e.success), 0) AS success_rate,
+  count(*) FILTER (WHERE NOT u.verified) AS unverified_episodes
 FROM episodes e JOIN runs u USING (file_sha256)
 GROUP BY u.method, u.profile, e.suite, e.axis, e.cell
 ORDER BY u.method, u.profile, e.suite, e.axis, e.cell""",
     # Arms are (method, profile); each unordered pair of arms appears once, lower arm first.
     "paired_outcomes": """
 WITH arm AS (
-  SELECT e.*, u.method, u.profile FROM episodes e JOIN runs u USING (file_sha256)
+  SELECT e.*, u.method, u.profile, u.verified FROM episodes e JOIN runs u USING (file_sha256)
   WHERE e.initial_state_sha256 IS NOT NULL)
 SELECT a.method AS method_a, a.profile AS profile_a, b.method AS method_b, b.profile AS profile_b,
   a.suite, a.task, a.axis, a.cell, a.initial_state_sha256, a.episode_id AS episode_a, b.episode_id AS episode_b,
-  a.success AS success_a, b.success AS success_b
+  a.success AS success_a, b.success AS success_b, a.verified AS verified_a, b.verified AS verified_b
 FROM arm a JOIN arm b ON a.initial_state_sha256 = b.initial_state_sha256
   AND a.suite IS NOT DISTINCT FROM b.suite AND a.task IS NOT DISTINCT FROM b.task
   AND a.axis IS NOT DISTINCT FROM b.axis AND a.cell IS NOT DISTINCT FROM b.cell
   AND (a.method < b.method OR (a.method = b.method AND a.profile < b.profile))""",
+    # One row per file that failed verification, with its first violation.
+    "unverified_traces": """
+SELECT u.path, u.file_sha256, u.run_id, u.routes, u.violations, u.warnings, f.property_id AS first_property,
+  f.route_id AS first_route_id, f.reason AS first_reason
+FROM runs u LEFT JOIN (
+  SELECT * FROM verify_findings WHERE NOT warning
+  QUALIFY row_number() OVER (PARTITION BY file_sha256 ORDER BY position) = 1) f USING (file_sha256)
+WHERE NOT u.verified
+ORDER BY u.path""",
 }

@@ -4,7 +4,8 @@ Each check recomputes what it verifies from the logged inputs and the run header
 prompt from the instruction and the named renderer, hashes from bytes, scores from components
 and coefficients, the cascade decision from the checks) and returns the reasons a route breaks
 the property, one line each. The file-level properties (S1 structure, I2 episodes) live in
-`verifier.scan`, which owns the state that spans records.
+`verifier.scan`, which owns the state that spans records; A1 (signatures) lives in
+`verifier.signatures`.
 """
 
 from __future__ import annotations
@@ -13,7 +14,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 from schema.hashing import sha256_text
-from schema.records import RERANKING_METHODS, WRONG_FIELD_CONTROLS, Candidate, Route, RunHeader, Signature
+from schema.records import RERANKING_METHODS, WRONG_FIELD_CONTROLS, Candidate, Capsule, Route, RunHeader, Signature
 from verifier import spec
 
 RouteCheck = Callable[[Route, RunHeader], list[str]]
@@ -28,7 +29,7 @@ class Property:
     id: str
     # One line: what holding it guarantees.
     title: str
-    # The per-route check, or None when the property is checked over records (S1, I2) or on demand (R1).
+    # The per-route check, or None when the property is checked over records (S1, I2) or on demand (R1, A1).
     check: RouteCheck | None = None
 
 
@@ -82,6 +83,11 @@ def _i3(route: Route, header: RunHeader) -> list[str]:
         reasons.append("route not admitted but did slow-path work or is not in state bypass")
     if route.admitted and route.state == "bypass":
         reasons.append("admitted route in state bypass")
+    if route.candidates and (header.memory is None or header.encoder is None):
+        missing = " and ".join(n for n, v in (("memory", header.memory), ("encoder", header.encoder)) if v is None)
+        reasons.append(f"the route retrieved {len(route.candidates)} candidates, but the run header names no {missing}")
+    if header.memory is not None and len(route.candidates) > header.memory.entries:
+        reasons.append(f"{len(route.candidates)} candidates from a memory of {header.memory.entries} entries")
     if route.method == "base" and route.admitted:
         reasons.append("method base admitted the slow path")
     elif route.method != "base" and route.admitted != _admits(header, route.label):
@@ -153,9 +159,13 @@ def _reasons_agree_with_components(route: Route, header: RunHeader) -> list[str]
         if c is None:
             reasons.append(f"check of rank {check.rank} names {check.entry_id}, which was not retrieved")
             continue
-        for flag, reason in ((c.r_obj, "object_conflict"), (c.r_tgt, "target_conflict")):
-            if flag and reason not in check.reasons:
-                reasons.append(f"rank {check.rank}: {reason} indicated by its components is missing from its reasons")
+        context = (c.y_obj, spec.canonical_relation(c.context.relation), c.y_tgt)
+        expected, open_reason = spec.check_reasons((task.obj, task.rel, task.tgt), route.task.issues, context,
+                                                   c.r_obj, c.r_tgt, header.profile == "strict")  # fmt: skip
+        logged = [r for r in check.reasons if r != open_reason]
+        if logged != expected:
+            reasons.append(f"rank {check.rank}: reasons {list(check.reasons)}, the logged task, context and "
+                           f"components give {expected}")  # fmt: skip
         if check.eligible and not (c.y_obj and c.y_tgt and c.context.relation):
             reasons.append(f"rank {check.rank} is eligible with an empty context")
         if check.eligible and header.profile == "strict" and (c.y_obj, c.y_tgt) != (task.obj, task.tgt):
@@ -195,6 +205,10 @@ def _components_recompute(c: Candidate, i: int, x_obj: str, x_tgt: str) -> list[
     reasons = []
     if c.clip_rank != i + 1:
         reasons.append(f"candidate {i} has clip_rank {c.clip_rank}")
+    y_obj, _, y_tgt = spec.context_signature(c.context.object, c.context.relation, c.context.target)
+    if (c.y_obj, c.y_tgt) != (y_obj, y_tgt):
+        reasons.append(f"{c.entry_id}: parsed context ({c.y_obj!r}, {c.y_tgt!r}) is not ParseContext of its logged "
+                       f"context ({y_obj!r}, {y_tgt!r})")  # fmt: skip
     m_obj, m_tgt = spec.jaccard(x_obj, c.y_obj), spec.jaccard(x_tgt, c.y_tgt)
     expected = {
         "m_obj": m_obj,
@@ -234,14 +248,28 @@ def _c3(route: Route, header: RunHeader) -> list[str]:
     if chosen is None:
         return reasons + [f"authorized entry {route.authorized_entry_id} was not retrieved"]
     task = route.task_signature
+    fields = (cap.object, cap.relation, cap.target)
+    if cap.relation not in spec.RELATION_ALIASES:
+        reasons.append(f"capsule relation {cap.relation!r} is not a canonical relation")
     if cap.fields_from == "task":
-        if (cap.object, cap.relation, cap.target) != (task.obj, task.rel, task.tgt):
+        if fields != (task.obj, task.rel, task.tgt):
             reasons.append("capsule says its fields come from the task parse, but they differ from it")
-    elif (cap.object, cap.target) != (chosen.y_obj, chosen.y_tgt):
-        reasons.append("capsule fields are not the accepted context's")
+    elif fields != spec.context_signature(chosen.context.object, chosen.context.relation, chosen.context.target):
+        reasons.append(f"capsule fields {fields} are not the accepted context's object, relation and target")
+    reasons += _capsule_signature(cap)
     if header.profile == "strict" and route.method == "town" and cap.fields_from != "task":
         reasons.append("strict: capsule fields must come from the task's own parse")
     return reasons
+
+
+def _capsule_signature(cap: Capsule) -> list[str]:
+    """sig(capsule text) is the capsule's own fields, when no field holds a relation phrase of its own."""
+    if spec.mentions_relation(cap.object) or spec.mentions_relation(cap.target):
+        return []  # "put the bowl on the left ..." may parse otherwise; the verifier does not guess how
+    logged = (cap.signature.obj, cap.signature.rel, cap.signature.tgt)
+    if logged != (cap.object, cap.relation, cap.target):
+        return [f"capsule signature {logged} is not its own fields {(cap.object, cap.relation, cap.target)}"]
+    return []
 
 
 def _control_capsule(route: Route) -> list[str]:
@@ -253,6 +281,7 @@ def _control_capsule(route: Route) -> list[str]:
         reasons.append(f"{route.method}: capsule fields_from is {cap.fields_from!r}, expected 'control'")
     if cap.text != spec.capsule_text(cap.object, cap.relation, cap.target) or route.resolved_instruction != cap.text:
         reasons.append("capsule text or resolved_instruction does not match the template for its logged fields")
+    reasons += _capsule_signature(cap)
     contexts = [(c.y_obj, c.y_tgt) for c in route.candidates]
     found = spec.wrong_field(task.obj, task.tgt, contexts, route.method)
     wrong = found[1] if found else "?"
@@ -290,6 +319,7 @@ def w1_is_violation(header: RunHeader) -> bool:
 
 CATALOGUE: tuple[Property, ...] = (
     Property("S1", "every message validates; one run header; compatible version; nothing removed, duplicated, added"),
+    Property("S2", "one view: the summary indexes exactly the data section; no record the catalogue does not know"),
     Property("H1", "every logged SHA-256 equals the hash of the logged bytes", _h1),
     Property("I1", "a route that is not authorized runs P(l) byte for byte, with u* = l", _i1),
     Property("I2", "one route per episode, fixed before the first step; every action from the frozen policy"),
@@ -300,5 +330,6 @@ CATALOGUE: tuple[Property, ...] = (
     Property("W1", "no authorized route changes the task signature or carries memory text (strict: violation)",
              w1_reasons),  # fmt: skip
     Property("R1", "re-running the interface from the header reproduces every route (--recompute)"),
+    Property("A1", "the trace is signed by a trusted key over exactly its bytes (--trusted-key)"),
 )
 BY_ID = {p.id: p for p in CATALOGUE}

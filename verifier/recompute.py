@@ -37,24 +37,72 @@ class RecomputeInputs:
     manifest: str | None = None
 
 
+# Header fields that differ between the files of one configuration (shards, runs, numbering).
+_PER_FILE = {"run_id", "created_unix_ns", "shard", "route_prefix", "first_route", "routes_copied"}
+# Interfaces rebuilt in this process, by (configuration, inputs): loading the encoder and indexing the
+# memory is most of R1's cost, so every file of one configuration shares them. A few configurations at most.
+_INTERFACES: dict[tuple[str, RecomputeInputs], Any] = {}
+_MAX_INTERFACES = 8
+
+
+def shipped_configuration_problems(header: RunHeader) -> list[str]:
+    """Where the header's frozen configuration is not the one this version ships (paper Eq. 5, K, Top-2).
+
+    Rebuilding the interface from the header's own coefficients would reproduce a consistently
+    reconfigured trace; the shipped values are what the header's method and profile mean.
+    """
+    from town_core.config import TownConfig
+
+    shipped = TownConfig()
+    problems = []
+    if header.coefficients != shipped.coefficients:
+        changed = [name for name, value in header.coefficients if getattr(shipped.coefficients, name) != value]
+        problems.append(f"run header coefficients differ from the shipped ones in {', '.join(changed)}")
+    for name, logged, value in (("top_k", header.top_k, shipped.top_k),
+                                ("max_checks", header.max_checks, shipped.max_checks)):  # fmt: skip
+        if logged != value:
+            problems.append(f"run header {name} is {logged}, the shipped configuration's is {value}")
+    return problems
+
+
 class Recomputer:
-    """Re-runs routes with an interface rebuilt from each run header (one interface per header)."""
+    """Re-runs routes with an interface rebuilt from each run header, shared by every file of a configuration."""
 
     def __init__(self, inputs: RecomputeInputs) -> None:
         self.inputs = inputs
-        self._interfaces: dict[str, Any] = {}
+        self._reported: set[str] = set()
 
     def __call__(self, route: Route, header: RunHeader) -> list[str]:
-        """Reasons `route` is not what the rebuilt interface produces for its inputs."""
-        interface = self._interface(header)
-        again = interface.resolve(route.instruction, label=route.label, input_id=route.input_id).route
-        return diff_routes(route.model_dump(mode="json"), again.model_dump(mode="json"))
+        """Reasons `route` is not what the rebuilt interface produces for its inputs.
 
-    def _interface(self, header: RunHeader) -> Any:
-        key = sha256_json(header.model_dump(mode="json", exclude={"run_id", "created_unix_ns", "shard"}))
-        if key not in self._interfaces:
-            self._interfaces[key] = build_interface(header, self.inputs)
-        return self._interfaces[key]
+        The header's departures from the shipped configuration are reported once per file, with
+        its first route.
+        """
+        key = _configuration_key(header)
+        reasons = []
+        if key not in self._reported:
+            self._reported.add(key)
+            reasons += shipped_configuration_problems(header)
+        interface = _interface(header, key, self.inputs)
+        again = interface.resolve(route.instruction, label=route.label, input_id=route.input_id).route
+        return reasons + diff_routes(route.model_dump(mode="json"), again.model_dump(mode="json"))
+
+
+def _configuration_key(header: RunHeader) -> str:
+    return sha256_json(header.model_dump(mode="json", exclude=_PER_FILE))
+
+
+def _interface(header: RunHeader, key: str, inputs: RecomputeInputs) -> Any:
+    cached = _INTERFACES.get((key, inputs))
+    if cached is None:
+        if len(_INTERFACES) >= _MAX_INTERFACES:
+            _INTERFACES.pop(next(iter(_INTERFACES)))
+        cached = _INTERFACES[(key, inputs)] = build_interface(header, inputs)
+    return cached
+
+
+# Encoders loaded in this process, by (spec, checkpoint): one load per process, whatever the files.
+_ENCODERS: dict[tuple[str, str | None], Any] = {}
 
 
 def build_interface(header: RunHeader, inputs: RecomputeInputs) -> Any:
@@ -79,7 +127,10 @@ def build_interface(header: RunHeader, inputs: RecomputeInputs) -> Any:
             raise RecomputeError(f"manifest {config.manifest} does not hash to the trace's manifest_sha256")
     encoder = None
     if header.encoder is not None:
-        encoder = CachedEncoder(build_encoder(config.encoder, config.encoder_checkpoint))
+        encoder = _ENCODERS.get((config.encoder, config.encoder_checkpoint))
+        if encoder is None:
+            encoder = CachedEncoder(build_encoder(config.encoder, config.encoder_checkpoint))
+            _ENCODERS[(config.encoder, config.encoder_checkpoint)] = encoder
         if encoder.info.weights_sha256 != header.encoder.weights_sha256:
             raise RecomputeError(
                 f"encoder {header.encoder.encoder_id} weights at hand hash to {encoder.info.weights_sha256[:12]}..., "

@@ -8,15 +8,20 @@ is violated, 0 otherwise (warnings do not fail a file).
 from __future__ import annotations
 
 import json
+import os
 import xml.etree.ElementTree as ET
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
+
+from schema.outputs import StagedFile, write_text
 
 EXIT_OK, EXIT_VIOLATION, EXIT_MALFORMED = 0, 1, 2
 # Offending records kept per property and file; counts are always complete.
 MAX_OFFENDERS = 100
-PROPERTY_IDS = ("S1", "H1", "I1", "I2", "I3", "C1", "C2", "C3", "W1", "R1")
+PROPERTY_IDS = ("S1", "S2", "H1", "I1", "I2", "I3", "C1", "C2", "C3", "W1", "R1", "A1")
+# Why a property checked only on demand has no tally: said in the table and the JSON, never left out silently.
+NOT_CHECKED = {"A1": "not checked (no --trusted-key)"}
 
 
 @dataclass(frozen=True)
@@ -115,6 +120,9 @@ def render_table(reports: Sequence[FileReport], first: int = 3) -> str:
         t = merged.get(pid)
         if t is None and pid in ("R1", "I2"):
             continue
+        if t is None and pid in NOT_CHECKED:
+            lines.append(f"{pid:<9}{NOT_CHECKED[pid]:>9}")
+            continue
         t = t or Tally()
         checked = t.checked
         ids = ", ".join(dict.fromkeys(o.route_id or "-" for o in t.offenders[:first]))
@@ -135,6 +143,7 @@ def to_json(reports: Sequence[FileReport]) -> dict[str, Any]:
     """The machine-readable report (`--json`)."""
     return {
         "exit_code": overall_exit(reports),
+        "not_checked": {pid: why for pid, why in NOT_CHECKED.items() if not any(pid in r.tallies for r in reports)},
         "files": [
             {
                 "path": r.path,
@@ -161,15 +170,18 @@ def to_json(reports: Sequence[FileReport]) -> dict[str, Any]:
     }
 
 
-def write_json(reports: Sequence[FileReport], path: str) -> None:
-    """Write `to_json` to a file."""
-    with open(path, "w", encoding="utf-8") as handle:
-        json.dump(to_json(reports), handle, indent=1, ensure_ascii=False)
-        handle.write("\n")
+def write_json(reports: Sequence[FileReport], path: str, *, force: bool = False,
+               inputs: Iterable[str | os.PathLike[str] | None] = ()) -> None:  # fmt: skip
+    """Write `to_json` to a file, by `schema.outputs` (moved into place when complete; an existing
+    file only with `force`; never one of `inputs`)."""
+    text = json.dumps(to_json(reports), indent=1, ensure_ascii=False) + "\n"
+    write_text(path, text, force=force, inputs=inputs)
 
 
-def write_junit(reports: Sequence[FileReport], path: str) -> None:
-    """JUnit XML: one test suite per file, one test case per property, a failure per violation."""
+def write_junit(reports: Sequence[FileReport], path: str, *, force: bool = False,
+                inputs: Iterable[str | os.PathLike[str] | None] = ()) -> None:  # fmt: skip
+    """JUnit XML: one test suite per file, one test case per property, a failure per violation
+    (written as `write_json` writes)."""
     suites = ET.Element("testsuites", name="town-verify")
     for r in reports:
         suite = ET.SubElement(suites, "testsuite", name=r.path)
@@ -190,4 +202,5 @@ def write_junit(reports: Sequence[FileReport], path: str) -> None:
         suite.set("tests", str(len(suite)))
         suite.set("failures", str(failures))
         suite.set("errors", str(errors))
-    ET.ElementTree(suites).write(path, encoding="utf-8", xml_declaration=True)
+    with StagedFile(path, force=force, inputs=inputs) as staged:
+        ET.ElementTree(suites).write(staged.path, encoding="utf-8", xml_declaration=True)

@@ -56,3 +56,43 @@ class RouteIds:
     def intervals(self) -> int:
         """How many intervals are held (a measure of the memory used)."""
         return sum(len(s) for s, _ in self._intervals.values()) + len(self._other)
+
+
+class RouteNumbering:
+    """Route ids of one file: `<prefix>-<n>`, n = first, first + 1, ... in file order, 6 digits at least.
+
+    An interface numbers its routes this way and writes the prefix and the first number into the
+    run header (schema 1.2), so a route removed, moved, repeated or copied in from another run
+    breaks the sequence even when `seq` and the `trace_end` counts were renumbered to match.
+    Traces before 1.2 name no prefix: the first route's is taken, and it must start with the run
+    id. Files whose routes were copied from another trace (`routes_copied`) are only checked for
+    uniqueness (`RouteIds`).
+    """
+
+    def __init__(self, run_id: str, prefix: str | None, first: int, copied: bool) -> None:
+        self.run_id, self.prefix, self.next, self.copied = run_id, prefix, first, copied
+        self._seen = RouteIds()
+
+    def add(self, route_id: str) -> str | None:
+        """Why `route_id` cannot be the file's next route (None: it is)."""
+        if self._seen.add(route_id):
+            return "route_id logged twice"
+        if self.copied:
+            return None
+        match = _NUMBERED.match(route_id)
+        if match is None:
+            return f"route_id {route_id!r} is not of the form <prefix>-<number>"
+        prefix, digits = match.group(1), match.group(2)
+        if self.prefix is None:
+            if prefix != self.run_id and not prefix.startswith(f"{self.run_id}-"):
+                return f"route_id {route_id!r} does not carry the run id {self.run_id!r}: a route of another run"
+            self.prefix = prefix
+        expected = f"{self.prefix}-{self.next:06d}"
+        self.next += 1
+        if route_id == expected:
+            return None
+        if prefix != self.prefix:
+            return f"route_id {route_id!r} has prefix {prefix!r}, the run's is {self.prefix!r}: a route of another run"
+        # Resynchronise, so that one removed route is one finding, not one per route after it.
+        self.next = int(digits) + 1
+        return f"route_id {route_id!r} where {expected!r} comes next: routes removed, moved or added"

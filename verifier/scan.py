@@ -10,29 +10,28 @@ MCAP summary says they hold steps or episodes (or that have no summary to ask).
 
 from __future__ import annotations
 
+import json
 import os
-import struct
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
-from mcap.exceptions import McapError
-from mcap.reader import make_reader
 from pydantic import ValidationError
 
 from schema.constants import (
     KIND_BY_TOPIC,
-    MESSAGE_ENCODING,
-    SCHEMA_ENCODING,
     SCHEMA_MAJOR,
     TOPIC_EPISODE,
+    TOPIC_RUN,
     TOPIC_STEP,
 )
+from schema.container import DEFAULT_LIMITS, Container, ContainerMessage, Limits, summary_topic_counts
+from schema.embedded import embedded_schema_problem
 from schema.errors import TraceError
-from schema.io import RawMessage, iter_trace
 from schema.records import MODEL_BY_KIND, Episode, Route, RunHeader, Step, TraceEnd
+from schema.structure import message_problems
 from verifier.properties import CATALOGUE, w1_is_violation, w1_reasons
 from verifier.results import FileReport
-from verifier.route_ids import RouteIds
+from verifier.route_ids import RouteNumbering
 
 # A route-level recomputation (R1): reasons a route does not reproduce.
 Recompute = Callable[[Route, RunHeader], list[str]]
@@ -55,13 +54,15 @@ class _State:
     steps: int = 0
     episodes: int = 0
     route_prompts: dict[str, str] = field(default_factory=dict)
-    # Routing-only files: ids seen, in (usually) constant memory.
-    route_ids: RouteIds = field(default_factory=RouteIds)
+    # Route ids: consecutive per the header's numbering, and unique, in (usually) constant memory.
+    numbering: RouteNumbering | None = None
     open_episodes: dict[str, _Episode] = field(default_factory=dict)
     closed_episodes: set[str] = field(default_factory=set)
     routes_in_episodes: set[str] = field(default_factory=set)
     last_route_id: str | None = None
     headless: bool = False
+    # (topic, schema name, schema bytes) already compared with the shipped schemas.
+    schemas_checked: set[tuple[str, str, bytes]] = field(default_factory=set)
 
     def s1(self, record_id: str | None, reason: str, malformed: bool = False) -> None:
         self.report.add("S1", record_id, reason, malformed=malformed)
@@ -69,26 +70,20 @@ class _State:
 
 def _has_episode_records(path: str) -> bool:
     """Whether the file may hold steps or episodes (True when its summary cannot tell)."""
-    try:
-        with open(path, "rb") as handle:
-            summary = make_reader(handle).get_summary()
-    except (McapError, OSError, ValueError, KeyError, EOFError, struct.error, MemoryError):
-        return True  # damaged: the streaming pass reports how
-    if summary is None or summary.statistics is None:
-        return True
-    topics = {c.id: c.topic for c in summary.channels.values()}
-    counts = summary.statistics.channel_message_counts
-    return any(counts.get(cid, 0) for cid, topic in topics.items() if topic in (TOPIC_STEP, TOPIC_EPISODE))
+    counts = summary_topic_counts(path)
+    return counts is None or bool(counts.get(TOPIC_STEP, 0) or counts.get(TOPIC_EPISODE, 0))
 
 
-def check_file(path: str | os.PathLike[str], recompute: Recompute | None = None) -> FileReport:
+def check_file(path: str | os.PathLike[str], recompute: Recompute | None = None,
+               limits: Limits = DEFAULT_LIMITS) -> FileReport:  # fmt: skip
     """Check every property on one trace file; never raises for bad data (it is in the report)."""
     name = os.fspath(path)
     report = FileReport(path=name)
     state = _State(report=report, keep_routes=_has_episode_records(name))
+    container = Container(name, limits)
     try:
-        for position, raw in enumerate(iter_trace(name, validate=False)):
-            _message(state, position, raw, recompute)
+        for message in container.messages():
+            _message(state, message, recompute)
     except TraceError as err:
         report.fail(str(err))
         report.add("S1", state.last_route_id, f"trace unreadable after {state.routes} routes: {err.problem}",
@@ -96,37 +91,52 @@ def check_file(path: str | os.PathLike[str], recompute: Recompute | None = None)
     else:
         if not state.ended:
             state.s1(None, "no trace_end record: the file was truncated or its writer never closed it", True)
+    report.checked("S2")
+    for finding in container.findings:
+        report.add("S2", None, finding)
     for episode_id, episode in state.open_episodes.items():
         report.add("I2", episode.route_id, f"episode {episode_id} has {episode.steps} steps but no episode record")
     report.routes, report.steps, report.episodes = state.routes, state.steps, state.episodes
     return report
 
 
-def _message(state: _State, position: int, raw: RawMessage, recompute: Recompute | None) -> None:
+def _record_id(message: ContainerMessage) -> str | None:
+    """The route id a bad message names, read only when it is needed (a finding to attribute)."""
+    try:
+        value = json.loads(message.data)
+    except (ValueError, RecursionError):
+        return None
+    found = value.get("route_id") if isinstance(value, dict) else None
+    return found if isinstance(found, str) else None
+
+
+def _message(state: _State, message: ContainerMessage, recompute: Recompute | None) -> None:
     state.report.checked("S1")
-    topic, seq = raw.topic, raw.seq
-    kind = KIND_BY_TOPIC.get(topic)
-    raw_id = raw.data.get("route_id")
-    record_id = raw_id if isinstance(raw_id, str) else None
-    if kind is None:
-        state.s1(record_id, f"record {position}: unknown topic {topic!r}", malformed=True)
+    position, topic, seq = message.position, message.topic, message.sequence
+    problems = message_problems(message, ended=state.ended)
+    for problem in problems:
+        state.s1(_record_id(message), f"record {position} ({topic}): {problem.text}", malformed=problem.unreadable)
+    if any(problem.unreadable for problem in problems):
         return
-    if (raw.message_encoding, raw.schema_encoding) != (MESSAGE_ENCODING, SCHEMA_ENCODING):
-        state.s1(record_id, f"record {position} ({topic}): encodings {raw.message_encoding}/{raw.schema_encoding}, "
-                 f"expected {MESSAGE_ENCODING}/{SCHEMA_ENCODING}", malformed=True)  # fmt: skip
-        return
+    kind = KIND_BY_TOPIC[topic]
+    embedded = (topic, message.schema_name, message.schema_data)
+    if embedded not in state.schemas_checked:
+        state.schemas_checked.add(embedded)
+        version = state.header.schema_version if state.header is not None else _raw_version(message)
+        schema_problem = embedded_schema_problem(kind, message.schema_name, message.schema_data, version)
+        if schema_problem is not None:
+            state.s1(_record_id(message), f"record {position} ({topic}): {schema_problem}")
     try:
         # strict, as the embedded JSON Schema: "true" is not a bool, "1" not an int, NaN not a number.
-        record = MODEL_BY_KIND[kind].model_validate_json(raw.payload, strict=True)
+        record = MODEL_BY_KIND[kind].model_validate_json(message.data, strict=True)
     except ValidationError as err:
         first = err.errors()[0]
         where = ".".join(str(p) for p in first["loc"]) or "<record>"
-        state.s1(record_id, f"record {position} ({topic}): field '{where}': {first['msg']}", malformed=True)
+        state.s1(_record_id(message), f"record {position} ({topic}): field '{where}': {first['msg']}", malformed=True)
         state.expected_seq = seq + 1
         return
+    record_id = getattr(record, "route_id", None)
     _sequence(state, position, record.seq, seq, record_id)
-    if state.ended:
-        state.s1(record_id, f"record {position} comes after the trace_end record")
     if isinstance(record, RunHeader):
         _header(state, position, record)
     elif isinstance(record, TraceEnd):
@@ -147,6 +157,17 @@ def _message(state: _State, position: int, raw: RawMessage, recompute: Recompute
         _episode(state, record)
 
 
+def _raw_version(message: ContainerMessage) -> str | None:
+    if message.topic != TOPIC_RUN:
+        return None
+    try:
+        value = json.loads(message.data)
+    except (ValueError, RecursionError):
+        return None
+    version = value.get("schema_version") if isinstance(value, dict) else None
+    return version if isinstance(version, str) else None
+
+
 def _sequence(state: _State, position: int, seq: int, mcap_seq: int, record_id: str | None) -> None:
     if seq != mcap_seq:
         state.s1(record_id, f"record {position}: seq {seq} differs from its MCAP message sequence {mcap_seq}")
@@ -160,7 +181,7 @@ def _sequence(state: _State, position: int, seq: int, mcap_seq: int, record_id: 
 
 def _header(state: _State, position: int, header: RunHeader) -> None:
     if state.header is not None or position != 0:
-        state.s1(None, f"record {position}: a second run header (a trace has exactly one, first)", malformed=True)
+        state.report.fail(f"record {position}: a second run header (a trace has exactly one, first)")
         return
     major = header.schema_version.split(".")[0]
     if major != str(SCHEMA_MAJOR):
@@ -189,12 +210,13 @@ def _route(state: _State, route: Route, recompute: Recompute | None) -> None:
         report.checked("R1")
         for reason in recompute(route, header):
             report.add("R1", route.route_id, reason)
+    if state.numbering is None:
+        state.numbering = RouteNumbering(header.run_id, header.route_prefix, header.first_route, header.routes_copied)
+    problem = state.numbering.add(route.route_id)
+    if problem is not None:
+        state.s1(route.route_id, problem)
     if state.keep_routes:
-        if route.route_id in state.route_prompts:
-            state.s1(route.route_id, "route_id logged twice")
         state.route_prompts[route.route_id] = route.resolved_prompt_sha256
-    elif state.route_ids.add(route.route_id):
-        state.s1(route.route_id, "route_id logged twice")
 
 
 def _step(state: _State, step: Step) -> None:
@@ -245,6 +267,12 @@ def _episode(state: _State, episode: Episode) -> None:
 
 def _end(state: _State, end: TraceEnd) -> None:
     state.ended = True
+    if end.recovery is not None:
+        # Not its writer's close: `town trace recover` rewrote what survived of a damaged file.
+        source = f" from a file with SHA-256 {end.recovered_from_sha256[:12]}..." if end.recovered_from_sha256 else ""
+        what = "cut at its end" if end.recovery == "recovered" else "damaged inside; records after the damage lost"
+        state.report.add("S1", None, f"trace {end.recovery} by town trace recover{source} ({what}): the writer never "
+                         "closed it", warning=True)  # fmt: skip
     for kind, logged, counted in (("routes", end.routes, state.routes), ("steps", end.steps, state.steps),
                                   ("episodes", end.episodes, state.episodes)):  # fmt: skip
         if logged != counted:

@@ -1,5 +1,8 @@
 """The contract's formulas, restated for the verifier from DESIGN.md, independently of `town_core`.
 
+The text functions are pure and memoised (a trace repeats the same memory contexts and task
+phrases on route after route).
+
 The verifier must not trust the code that wrote a trace, so it does not import it: the prompt
 renderers, the capsule template, token-set Jaccard and the score are written again here from the
 specification. A test compares both implementations on many inputs; if they ever disagree, one of
@@ -8,6 +11,7 @@ them is wrong, and the verifier is what says so.
 
 from __future__ import annotations
 
+import functools
 import math
 import re
 
@@ -39,11 +43,58 @@ def capsule_text(obj: str, rel: str, tgt: str) -> str:
     return "put the " + obj + " " + rel + " the " + tgt
 
 
+# The relation-alias map (DESIGN.md: "on/onto/on top of -> on; in/into/inside -> in, ..."), restated.
+RELATION_ALIASES: dict[str, tuple[str, ...]] = {
+    "on": ("on", "onto", "on to", "on top of", "on the top of", "atop", "upon", "on top"),
+    "in": ("in", "into", "in to", "inside", "inside of", "within"),
+    "under": ("under", "underneath", "beneath", "below"),
+    "next to": ("next to", "beside", "adjacent to", "alongside"),
+    "in front of": ("in front of", "to the front of", "at the front of"),
+    "behind": ("behind", "to the back of", "at the back of"),
+    "to the left of": ("to the left of", "left of", "on the left of", "at the left of"),
+    "to the right of": ("to the right of", "right of", "on the right of", "at the right of"),
+}
+_RELATION_OF = {phrase: canonical for canonical, phrases in RELATION_ALIASES.items() for phrase in phrases}
+_ARTICLES = frozenset({"a", "an", "the"})
+_NON_WORD = re.compile(r"[^\w]|_")
+
+
+def normalized_words(text: str) -> list[str]:
+    """Lower case, apostrophes dropped, punctuation and underscores to spaces, split on whitespace."""
+    return _NON_WORD.sub(" ", _APOSTROPHE.sub("", text.lower())).split()
+
+
+@functools.lru_cache(maxsize=1 << 16)
+def phrase(text: str) -> str:
+    """A normalised phrase: `normalized_words` without articles, joined by single spaces."""
+    return " ".join(w for w in normalized_words(text) if w not in _ARTICLES)
+
+
+@functools.lru_cache(maxsize=1 << 16)
+def canonical_relation(text: str) -> str:
+    """The canonical relation a whole phrase means, or "" when the alias map does not know it."""
+    return _RELATION_OF.get(" ".join(normalized_words(text)), "")
+
+
+@functools.lru_cache(maxsize=1 << 16)
+def context_signature(obj: str, rel: str, tgt: str) -> tuple[str, str, str]:
+    """ParseContext(h) of a stored context: its object and target phrases and canonical relation."""
+    return phrase(obj), canonical_relation(rel), phrase(tgt)
+
+
+@functools.lru_cache(maxsize=1 << 16)
+def mentions_relation(text: str) -> bool:
+    """Whether a relation phrase occurs in `text` (a capsule field that would parse ambiguously)."""
+    words = normalized_words(text)
+    return any(" ".join(words[i:j]) in _RELATION_OF for i in range(len(words)) for j in range(i + 1, len(words) + 1))
+
+
 def word_set(text: str) -> set[str]:
     """Lower-cased word tokens (apostrophes dropped), for the no-leak check."""
     return set(_WORD.findall(_APOSTROPHE.sub("", text.lower())))
 
 
+@functools.lru_cache(maxsize=1 << 16)
 def jaccard(a: str, b: str) -> float:
     """Token-set Jaccard of whitespace tokens; 0 when both are empty."""
     left, right = set(a.split()), set(b.split())
@@ -90,3 +141,31 @@ def is_meaningless(text: str) -> bool:
     if not text or any(not w for w in words):
         return False
     return all(w in NONCE_WORDS for w in words[:-1]) and any(n.startswith(words[-1]) for n in NONCE_WORDS)
+
+
+def check_reasons(task: tuple[str, str, str], issues: tuple[str, ...], context: tuple[str, str, str], r_obj: int,
+                  r_tgt: int, strict: bool) -> tuple[list[str], str | None]:  # fmt: skip
+    """R(h, l) restated: the checker's reasons, in its order, and the one reason that needs the parser.
+
+    The second value is "capsule_signature_mismatch" when the strict checker may or may not add
+    it (a field holding a relation phrase makes sig(capsule) something only the parser knows), or
+    None when it is determined (and then included in the list, or not, as the contract says).
+    """
+    reasons = []
+    if not all(context):
+        reasons.append("empty_context")
+    if r_obj:
+        reasons.append("object_conflict")
+    if r_tgt:
+        reasons.append("target_conflict")
+    if not strict:
+        return reasons, None
+    reasons += ["task:" + issue for issue in issues]
+    complete = all(task)
+    if not complete:
+        reasons.append("task_incomplete")
+    elif context != task:
+        reasons.append("signature_mismatch")
+    if complete and (mentions_relation(task[0]) or mentions_relation(task[2])):
+        return reasons, "capsule_signature_mismatch"
+    return reasons, None

@@ -9,6 +9,14 @@ Only the standard library and numpy are used: scipy is a test-time reference, no
 exact tests sum probabilities in log space (``math.lgamma``) and normalise by the total mass over
 the support, so the p-values agree with scipy to about 1e-11 relative error at the counts robot
 evaluations produce, and never exceed 1.
+
+Large counts answer in milliseconds too. Up to `EXACT_MAX_N` = 10^6 trials the exact tests sum
+every outcome from lgamma (skipping only terms that are exactly 0.0 in double precision, so the
+result is bit for bit the full sum); past it `verifier.stats_large` takes over: the same exact
+p-value by a log-space recurrence while the null distribution is narrow (sd <= 1000 outcomes), the
+normal approximation with continuity correction beyond. Each result's `method` says which, and
+`town stats` prints it. The Wilson interval is closed-form at every n (past 10^15 it is evaluated
+in a form that never converts n to a float, so n may exceed the float range).
 """
 
 from __future__ import annotations
@@ -23,12 +31,16 @@ from typing import SupportsIndex
 import numpy as np
 
 from schema.errors import UsageError
+from verifier.stats_large import EXACT, EXACT_MAX_N, fisher_large, mcnemar_large, window
 
 # Two-sided rule of the exact tests: an outcome is "as extreme" as the observed one when its
 # probability is at most the observed probability times (1 + this). It absorbs rounding in the log
 # weights, so mathematically tied outcomes are counted together; R's fisher.test and scipy's
 # binomtest use the same 1e-7.
 TIE_RELATIVE_TOLERANCE = 1e-7
+# Past this many trials the Wilson interval is evaluated as (p + r/2 +- sqrt(r (p q + r/4))) / (1 + r),
+# r = z^2 / n: the same interval, without the float(n) that overflows past 1.8e308.
+WILSON_DIRECT_MAX_N = 10**15
 # Bootstrap resamples are drawn this many at a time, to bound memory; the chunking is fixed so the
 # random stream, and hence every result, depends only on the inputs and the seed.
 _BOOTSTRAP_CHUNK = 1024
@@ -70,6 +82,9 @@ class FisherResult:
     p_value: float
     # ((k1, n1 - k1), (k2, n2 - k2)): one row per group, successes then failures.
     table: tuple[tuple[int, int], tuple[int, int]]
+    # How p_value was computed: "exact" (every table, n1 + n2 <= 10^6), "log-space" (the exact value
+    # by recurrence) or "normal" (approximation); see verifier.stats_large.
+    method: str = EXACT
 
 
 @dataclass(frozen=True)
@@ -82,6 +97,8 @@ class McNemarResult:
     c: int
     # Two-sided exact p-value, min(1, 2 * P(X <= min(b, c))) with X ~ Binomial(b + c, 1/2); 1.0 when b = c = 0.
     p_value: float
+    # How p_value was computed: "exact" (b + c <= 10^6), "log-space" or "normal"; see verifier.stats_large.
+    method: str = EXACT
 
 
 @dataclass(frozen=True)
@@ -133,10 +150,17 @@ def wilson(k: int, n: int, confidence: float = 0.95) -> Interval:
     confidence = _confidence(confidence)
     z = NormalDist().inv_cdf(0.5 + 0.5 * confidence)
     p_hat = k / n
-    # Newcombe (1998), method 3, written as scipy writes it.
-    denom = 2 * (n + z * z)
-    center = (2 * n * p_hat + z * z) / denom
-    delta = z / denom * math.sqrt(4 * n * p_hat * (1 - p_hat) + z * z)
+    if n <= WILSON_DIRECT_MAX_N:
+        # Newcombe (1998), method 3, written as scipy writes it.
+        denom = 2 * (n + z * z)
+        center = (2 * n * p_hat + z * z) / denom
+        delta = z / denom * math.sqrt(4 * n * p_hat * (1 - p_hat) + z * z)
+    else:
+        # The same interval divided through by 2n; sqrt(r) from logarithms, since n may not fit a float.
+        root_r = math.exp(math.log(z) - 0.5 * math.log(n))
+        r = root_r * root_r
+        center = (p_hat + r / 2) / (1 + r)
+        delta = root_r * math.sqrt(p_hat * (1 - p_hat) + r / 4) / (1 + r)
     low = 0.0 if k == 0 else center - delta
     high = 1.0 if k == n else center + delta
     return Interval(k=k, n=n, p_hat=p_hat, low=low, high=high, confidence=confidence)
@@ -150,7 +174,8 @@ def fisher_exact(k1: int, n1: int, k2: int, n2: int) -> FisherResult:
     of `TIE_RELATIVE_TOLERANCE`; the odds ratio is the sample (unconditional) one. Both agree with
     ``scipy.stats.fisher_exact`` on the same table, including its conventions for zero cells: inf when
     exactly the denominator is zero, nan (and p = 1) when all trials succeeded or all failed. Raises
-    `StatsInputError` unless 0 <= k1 <= n1, 0 <= k2 <= n2 and n1, n2 >= 1.
+    `StatsInputError` unless 0 <= k1 <= n1, 0 <= k2 <= n2 and n1, n2 >= 1. Past `EXACT_MAX_N` trials
+    the p-value comes from `verifier.stats_large.fisher_large` (`method` says how).
     """
     k1, n1, k2, n2 = _count("k1", k1), _count("n1", n1), _count("k2", k2), _count("n2", n2)
     _require_trials("n1", n1)
@@ -163,11 +188,24 @@ def fisher_exact(k1: int, n1: int, k2: int, n2: int) -> FisherResult:
     if successes == 0 or f1 + f2 == 0:
         # One column is empty: every table with these margins is the observed one.
         return FisherResult(odds_ratio=math.nan, p_value=1.0, table=table)
-    odds_ratio = k1 * f2 / (f1 * k2) if f1 > 0 and k2 > 0 else math.inf
+    try:
+        odds_ratio = k1 * f2 / (f1 * k2) if f1 > 0 and k2 > 0 else math.inf
+    except OverflowError:  # integers whose ratio exceeds the float range
+        odds_ratio = math.inf
+    if n1 + n2 > EXACT_MAX_N:
+        p_value, method = fisher_large(k1, n1, k2, n2, TIE_RELATIVE_TOLERANCE)
+        return FisherResult(odds_ratio=odds_ratio, p_value=p_value, table=table, method=method)
+
     # Given the margins, k1 ~ Hypergeometric: weight C(n1, x) C(n2, successes - x) for x in the support.
+    def log_weight(x: int) -> float:
+        return _log_comb(n1, x) + _log_comb(n2, successes - x)
+
     low, high = max(0, successes - n2), min(n1, successes)
-    log_weights = [_log_comb(n1, x) + _log_comb(n2, successes - x) for x in range(low, high + 1)]
-    return FisherResult(odds_ratio=odds_ratio, p_value=_two_sided(log_weights, k1 - low), table=table)
+    mode = min(high, max(low, (n1 + 1) * (successes + 1) // (n1 + n2 + 2)))
+    # Tables outside the window weigh exactly 0.0 after exp: the sums are the full support's.
+    lo, hi = window(log_weight, low, high, mode)
+    log_weights = [log_weight(x) for x in range(lo, hi + 1)]
+    return FisherResult(odds_ratio=odds_ratio, p_value=_two_sided(log_weights, log_weight(k1)), table=table)
 
 
 def mcnemar_exact(b: int, c: int) -> McNemarResult:
@@ -176,18 +214,24 @@ def mcnemar_exact(b: int, c: int) -> McNemarResult:
     Under the null each discordant pair favours either method with probability 1/2, so the p-value is
     min(1, 2 * P(X <= min(b, c))) for X ~ Binomial(b + c, 1/2); it agrees with
     ``scipy.stats.binomtest(min(b, c), b + c, 0.5).pvalue``. With no discordant pairs there is no
-    evidence either way and the p-value is 1.0. Raises `StatsInputError` on negative counts.
+    evidence either way and the p-value is 1.0. Raises `StatsInputError` on negative counts. Past
+    `EXACT_MAX_N` pairs the p-value comes from `verifier.stats_large.mcnemar_large` (`method` says how).
     """
     b, c = _count("b", b), _count("c", c)
     n = b + c
     if n == 0:
         return McNemarResult(b=b, c=c, p_value=1.0)
-    log_weights = [_log_comb(n, i) for i in range(n + 1)]
+    if n > EXACT_MAX_N:
+        p_value, method = mcnemar_large(b, c)
+        return McNemarResult(b=b, c=c, p_value=p_value, method=method)
+    # Outcomes outside the window weigh exactly 0.0 after exp: the sums are the full support's.
+    lo, hi = window(lambda i: _log_comb(n, i), 0, n, n // 2)
+    log_weights = [_log_comb(n, i) for i in range(lo, hi + 1)]
     top = max(log_weights)
     terms = [math.exp(w - top) for w in log_weights]
     # The weights are symmetric bit for bit (see _log_comb), so when b and c differ by at most one
     # the two halves sum to the same float and the p-value is exactly 1.0.
-    lower_tail = math.fsum(terms[: min(b, c) + 1]) / math.fsum(terms)
+    lower_tail = math.fsum(terms[: max(0, min(b, c) + 1 - lo)]) / math.fsum(terms)
     return McNemarResult(b=b, c=c, p_value=min(1.0, 2.0 * lower_tail))
 
 
@@ -241,9 +285,10 @@ def paired_cell_bootstrap(
     )
 
 
-def _two_sided(log_weights: list[float], observed: int) -> float:
-    """P(outcome no more likely than the observed one) for unnormalised log probabilities."""
-    threshold = log_weights[observed] + math.log1p(TIE_RELATIVE_TOLERANCE)
+def _two_sided(log_weights: list[float], observed: float) -> float:
+    """P(outcome no more likely than the observed one, of log weight `observed`), from unnormalised
+    log probabilities (outcomes missing from `log_weights` weigh exactly 0.0 after exp)."""
+    threshold = observed + math.log1p(TIE_RELATIVE_TOLERANCE)
     top = max(log_weights)
     terms = [math.exp(w - top) for w in log_weights]
     extreme = math.fsum(t for t, w in zip(terms, log_weights, strict=True) if w <= threshold)

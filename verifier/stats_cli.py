@@ -4,7 +4,9 @@
     town stats fisher 79/150 118/150
     town stats mcnemar 3 5
 
-Each prints one readable line, or with `--json` one JSON object. Counts are parsed here rather than
+Each prints one readable line, or with `--json` one JSON object. Past 10^6 trials the tests' p-values
+come from `verifier.stats_large` and the line says how, e.g. "(normal approximation, n > 10^6 and
+sd > 10^3)"; the JSON has the method in `method`. Counts are parsed here rather than
 by argparse so that a bad count (`79/abc`, `200/150`, `-3`) is a `StatsInputError`: one stderr line
 naming the argument, exit code 3. Non-finite floats (an infinite or undefined odds ratio) appear in
 JSON as the strings "inf" and "nan", which keeps the output strict JSON.
@@ -20,10 +22,13 @@ from collections.abc import Sequence
 
 from schema.cli_support import EXIT_OK, Parser, run_guarded
 from verifier.stats import StatsInputError, fisher_exact, mcnemar_exact, wilson
+from verifier.stats_large import EXACT, METHOD_NOTES, NORMAL
 
 PROG = "town stats"
 _WHOLE = re.compile(r"\d+")
 _PROPORTION = re.compile(r"(\d+)/(\d+)")
+# Counts typed with more digits are refused (Python's int() stops at 4300 digits by default).
+MAX_DIGITS = 1000
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -68,18 +73,21 @@ def run(args: argparse.Namespace) -> int:
         k1, n1 = _proportion("K1/N1", args.first)
         k2, n2 = _proportion("K2/N2", args.second)
         fisher = fisher_exact(k1, n1, k2, n2)
-        text = f"fisher {k1}/{n1} vs {k2}/{n2}: odds ratio {fisher.odds_ratio:.4g}, two-sided p = {fisher.p_value:.3g}"
+        text = (f"fisher {k1}/{n1} vs {k2}/{n2}: odds ratio {fisher.odds_ratio:.4g}, two-sided p = "
+                f"{fisher.p_value:.3g}{_note(fisher.method)}")  # fmt: skip
         record = {
             "statistic": "fisher",
             "table": [list(row) for row in fisher.table],
             "odds_ratio": _finite_or_name(fisher.odds_ratio),
             "p_value": fisher.p_value,
+            "method": fisher.method,
         }
     elif command == "mcnemar":
         b, c = _whole("B", args.b), _whole("C", args.c)
         mcnemar = mcnemar_exact(b, c)
-        text = f"mcnemar b={b} c={c}: exact two-sided p = {mcnemar.p_value:.3g}"
-        record = {"statistic": "mcnemar", "b": b, "c": c, "p_value": mcnemar.p_value}
+        exact = "" if mcnemar.method == NORMAL else "exact "
+        text = f"mcnemar b={b} c={c}: {exact}two-sided p = {mcnemar.p_value:.3g}{_note(mcnemar.method)}"
+        record = {"statistic": "mcnemar", "b": b, "c": c, "p_value": mcnemar.p_value, "method": mcnemar.method}
     else:  # argparse only lets the registered names through
         raise StatsInputError("STATISTIC", f"expected wilson, fisher or mcnemar, found {command!r}")
     print(json.dumps(record, allow_nan=False) if args.json else text)
@@ -97,6 +105,7 @@ def _whole(name: str, raw: str) -> int:
     """A count typed on the command line; the range checks are the statistic's own."""
     if _WHOLE.fullmatch(raw.strip()) is None:
         raise StatsInputError(name, f"expected a whole number >= 0, found {raw!r}")
+    _digits(name, raw.strip())
     return int(raw)
 
 
@@ -105,6 +114,8 @@ def _proportion(name: str, raw: str) -> tuple[int, int]:
     match = _PROPORTION.fullmatch(raw.strip())
     if match is None:
         raise StatsInputError(name, f"expected successes/trials such as 79/150, found {raw!r}")
+    _digits(name, match.group(1))
+    _digits(name, match.group(2))
     k, n = int(match.group(1)), int(match.group(2))
     if n == 0 or k > n:
         raise StatsInputError(name, f"expected successes <= trials and trials >= 1, found {raw!r}")
@@ -128,6 +139,16 @@ def _level(raw: str) -> float:
     if not 0.0 < level < 1.0:
         raise StatsInputError("--confidence", f"expected a number in (0, 1), found {raw!r}")
     return level
+
+
+def _digits(name: str, digits: str) -> None:
+    if len(digits) > MAX_DIGITS:
+        raise StatsInputError(name, f"expected a count of at most {MAX_DIGITS} digits, found {len(digits)} digits")
+
+
+def _note(method: str) -> str:
+    """' (how)' after a p-value the full exact sum did not compute; '' when it did."""
+    return "" if method == EXACT else f" ({METHOD_NOTES[method]})"
 
 
 def _finite_or_name(value: float) -> float | str:

@@ -14,7 +14,6 @@ in `ImportResult.prompt_mismatches`.
 
 from __future__ import annotations
 
-import os
 import re
 import sys
 import uuid
@@ -27,6 +26,7 @@ from tqdm import tqdm
 from replay.lerobot.dataset import LoggedDataset, LoggedEpisode, read_dataset
 from schema.errors import DataError, TraceError, UsageError
 from schema.hashing import sha256_bytes, sha256_text
+from schema.outputs import check_file_output, publish
 from schema.reader import iter_trace
 from schema.records import Episode, PolicyInfo, Route, RunHeader, Step
 from schema.writer import TraceWriter
@@ -88,7 +88,7 @@ def import_lerobot(
     `DatasetError`/`DataError` for bad data, `UsageError` for misuse.
     """
     root, out = Path(root), Path(out)
-    _check_output(out, force)
+    _check_output(out, force, (root, routes))
     policy = _policy_option(policy_id, policy_sha256)
     if routes is not None and (config is not None or town is not None):
         raise UsageError("a route trace brings its own configuration: pass either --routes or a configuration")
@@ -112,28 +112,26 @@ def import_lerobot(
         if method is not None and header.method != method:
             raise UsageError(f"--method {method}: the route trace's run header says method {header.method}")
         plan = _match_routes(dataset, recorded, Path(routes))
+        # The routes keep the deployed gate's ids and numbering; the verifier checks them for uniqueness.
+        header = header.model_copy(update={"routes_copied": True})
         origin = "recorded"
     else:
         assert policy is not None
         town = town or TownInterface(config or TownConfig(renderer=DEFAULT_RENDERER))
-        header = town.header.model_copy(update={"policy": policy})
+        header = town.trace_header(policy=policy)
         plan = [town.resolve(e.task, input_id=str(e.index)).route for e in dataset.episodes]
         origin = "re_resolved"
-    mismatches = _write(dataset, header, plan, origin, out, progress)
+    mismatches = _write(dataset, header, plan, origin, out, progress, force)
     steps = sum(len(e.frames) for e in dataset.episodes)
     count = len(dataset.episodes)
     matched = count if origin == "recorded" else 0
     return ImportResult(out, count, steps, matched, count - matched, tuple(mismatches), skipped)
 
 
-def _check_output(out: Path, force: bool) -> None:
-    """`out` may be written: not a folder, absent unless `force`, in an existing folder."""
-    if out.is_dir():
-        raise UsageError(f"{out}: is a folder, expected a trace file path")
-    if out.exists() and not force:
-        raise UsageError(f"{out}: already exists; pass --force to replace it")
-    if not out.parent.is_dir():
-        raise UsageError(f"{out.parent}: no such folder for the output trace")
+def _check_output(out: Path, force: bool, inputs: tuple[Path | None, ...]) -> None:
+    """`out` may be written: not a folder, absent unless `force`, in an existing folder, not an input
+    (`schema.outputs.check_file_output`)."""
+    check_file_output(out, force=force, inputs=inputs)
 
 
 def _policy_option(policy_id: str | None, policy_sha256: str | None) -> PolicyInfo | None:
@@ -219,7 +217,7 @@ def _episode_record(dataset: LoggedDataset, episode: LoggedEpisode, route: Route
 
 
 def _write(dataset: LoggedDataset, header: RunHeader, plan: list[Route], origin: str, out: Path,
-           progress: bool) -> list[str]:  # fmt: skip
+           progress: bool, force: bool) -> list[str]:  # fmt: skip
     """Write the trace to a temporary file beside `out` and rename it into place; returns the prompt mismatches."""
     assert header.policy is not None
     render = prompt_renderer(header.renderer)
@@ -259,7 +257,8 @@ def _write(dataset: LoggedDataset, header: RunHeader, plan: list[Route], origin:
                     )
                 writer.write(_episode_record(dataset, episode, route, origin))
                 bar.update(len(episode.frames))
-        os.replace(partial, out)
+        # Exclusive without force (a concurrent import to `out` loses), os.replace with it.
+        publish(partial, out, force=force)
     finally:
         # Only the partial file is ever removed: whatever was at `out` stays until the rename replaces it.
         partial.unlink(missing_ok=True)

@@ -39,6 +39,7 @@ def _episodes_so_far(folder: Path) -> int:
     return count
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("seed", [11, 23])
 def test_sigkill_of_a_parallel_eval(tmp_path: Path, capsys: pytest.CaptureFixture[str], seed: int) -> None:
     out = tmp_path / "eval"

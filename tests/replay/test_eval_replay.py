@@ -40,6 +40,7 @@ def _comparable(path: Path) -> list[dict[str, Any]]:
     return out
 
 
+@pytest.mark.slow
 def test_eval_writes_paired_episodes_that_verify(eval_dir: Path) -> None:
     items = plan(CONFIG)
     for method in CONFIG.methods:
@@ -54,6 +55,7 @@ def test_eval_writes_paired_episodes_that_verify(eval_dir: Path) -> None:
     assert [e.initial_state_sha256 for e in base] == [e.initial_state_sha256 for e in town]
 
 
+@pytest.mark.slow
 def test_same_seed_gives_identical_traces_except_timings(eval_dir: Path, tmp_path: Path) -> None:
     run_eval(CONFIG, tmp_path, jobs=1, progress=False)
     for method in CONFIG.methods:
@@ -61,6 +63,7 @@ def test_same_seed_gives_identical_traces_except_timings(eval_dir: Path, tmp_pat
         assert _comparable(tmp_path / name) == _comparable(eval_dir / name)
 
 
+@pytest.mark.slow
 def test_parallel_shards_neither_lose_nor_duplicate_episodes(eval_dir: Path, tmp_path: Path) -> None:
     result = run_eval(CONFIG, tmp_path, jobs=2, progress=False)
     for method in CONFIG.methods:
@@ -76,6 +79,7 @@ def test_parallel_shards_neither_lose_nor_duplicate_episodes(eval_dir: Path, tmp
                     single[e.episode_id].success, single[e.episode_id].steps, single[e.episode_id].initial_state_sha256)
 
 
+@pytest.mark.slow
 def test_replay_of_an_honest_trace_is_identical(eval_dir: Path) -> None:
     results = list(replay_file(eval_dir / "eval-town-s0.mcap"))
     assert len(results) == len(plan(CONFIG))
@@ -89,6 +93,7 @@ def _step_of(path: Path, t: int) -> tuple[str, int]:
     return longest.episode_id, min(t, longest.steps - 1)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(
     ("field", "quantity"),
     [("action", "action"), ("state_sha256", "state"), ("prompt_sha256", "prompt"), ("proprio", "proprio")],
@@ -113,6 +118,7 @@ def test_one_altered_step_is_caught_at_that_step(eval_dir: Path, tmp_path: Path,
     assert main(["replay", str(dst), "--episode", episode_id]) == 1
 
 
+@pytest.mark.slow
 def test_another_mujoco_version_is_refused(eval_dir: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     def change(d: Json, pick: int) -> None:
         d["mujoco_version"] = "3.3.7"
@@ -123,6 +129,7 @@ def test_another_mujoco_version_is_refused(eval_dir: Path, tmp_path: Path, capsy
     assert "recorded with MuJoCo 3.3.7" in capsys.readouterr().out
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(
     ("field", "value", "message"),
     [("backend", "isaac-sim", "unknown backend 'isaac-sim'"), ("model_sha256", "0" * 64, "model hash differs"),
@@ -140,6 +147,7 @@ def test_unreplayable_episodes_exit_2(eval_dir: Path, tmp_path: Path, capsys: py
     assert message in capsys.readouterr().out
 
 
+@pytest.mark.slow
 def test_replay_usage_errors(eval_dir: Path, capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["replay", str(eval_dir / "nothing.mcap")]) == 3
     assert main(["replay", str(eval_dir / "eval-town-s0.mcap"), "--episode", "no/such/episode"]) == 3
@@ -161,6 +169,7 @@ def test_eval_usage_errors(tmp_path: Path, capsys: pytest.CaptureFixture[str], a
     assert not (tmp_path / "e").exists()
 
 
+@pytest.mark.slow
 def test_eval_refuses_to_overwrite_without_force(eval_dir: Path, capsys: pytest.CaptureFixture[str]) -> None:
     before = {p.name: p.stat().st_mtime_ns for p in eval_dir.glob("*.mcap")}
     assert main(["eval", "--out", str(eval_dir), "--suites", "object", "--axes", "none"]) == 3
@@ -168,6 +177,7 @@ def test_eval_refuses_to_overwrite_without_force(eval_dir: Path, capsys: pytest.
     assert {p.name: p.stat().st_mtime_ns for p in eval_dir.glob("*.mcap")} == before
 
 
+@pytest.mark.slow
 def test_main_job_runs_verifies_replays_and_reports(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     """`town demo` on the embedded defaults, as the README's first command runs it."""
     assert main(["demo", "--out-dir", str(tmp_path / "traces"), "--jobs", "2"]) == 0
@@ -180,6 +190,7 @@ def test_main_job_runs_verifies_replays_and_reports(tmp_path: Path, capsys: pyte
     assert (tmp_path / "traces/report/report.html").stat().st_size > 0
 
 
+@pytest.mark.slow
 def test_a_users_policy_is_evaluated_and_replayed(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     spec = "tests.replay.logged_policies:HoldStillPolicy"
     out = tmp_path / "own"

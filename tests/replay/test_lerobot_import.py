@@ -21,13 +21,8 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("HF_DATASETS_OFFLINE", "1")
 
 from replay.lerobot import synthetic  # noqa: E402
-from replay.lerobot.dataset import (  # noqa: E402
-    INFO_PATH,
-    V21_EPISODES_PATH,
-    DatasetError,
-    LoggedDataset,
-    read_dataset,
-)
+from replay.lerobot.dataset import DatasetError, LoggedDataset, read_dataset  # noqa: E402
+from replay.lerobot.format import INFO_PATH, V21_EPISODES_PATH  # noqa: E402
 from replay.lerobot.importer import ImportResult, RouteMatchError, import_lerobot  # noqa: E402
 from schema.errors import DataError, TraceError, UsageError  # noqa: E402
 from schema.hashing import sha256_bytes, sha256_text  # noqa: E402
@@ -296,7 +291,7 @@ def test_usage_errors(tmp_path: Path) -> None:
     with pytest.raises(UsageError, match="64 lowercase hex"):
         import_lerobot(V3_FIXTURE, out, policy_id="p", policy_sha256="xyz", progress=False)
     out.write_bytes(b"keep")
-    with pytest.raises(UsageError, match="already exists; pass --force"):
+    with pytest.raises(UsageError, match="exists; pass --force"):
         _import(V3_FIXTURE, out)
     with pytest.raises(UsageError, match="no such folder"):
         _import(V3_FIXTURE, tmp_path / "missing" / "out.mcap")
@@ -441,6 +436,7 @@ def test_malformed_dataset_is_refused_and_nothing_is_written(
 # ---------------------------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_import_speed_is_measured(town: TownInterface, tmp_path: Path) -> None:
     # 5 x 100 here; synthetic.benchmark_import(100, 600) is the full-size measurement.
     figures = synthetic.benchmark_import(5, 100, workdir=tmp_path, town=town)

@@ -253,6 +253,7 @@ def test_plot_ee_path_writes_a_png(piper: PiperModel, episode: Episode, tmp_path
 # --- cost (printed, not asserted) ---------------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_measure_replay_cost(piper: PiperModel, episode: Episode) -> None:
     actions, states = episode
     begin = time.perf_counter()

@@ -251,7 +251,9 @@ def write_raw(
         for sequence, (topic, value) in enumerate(messages):
             if topic not in channels:
                 kind = KIND_BY_TOPIC.get(topic, "route")
-                schema_id = writer.register_schema(schema_name(kind), schema_encoding, b"{}")
+                # The schema this version ships: a bare `{}` is itself a finding (see schema.embedded).
+                embedded = json.dumps(record_json_schema(kind)).encode()
+                schema_id = writer.register_schema(schema_name(kind), schema_encoding, embedded)
                 channels[topic] = writer.register_channel(topic, message_encoding, schema_id)
             data = value if isinstance(value, bytes) else json.dumps(value).encode()
             writer.add_message(

@@ -96,6 +96,7 @@ def run(capsys: pytest.CaptureFixture[str], *argv: str) -> tuple[int, str, str]:
 def test_route_jsonl(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     source = write_jsonl(tmp_path / "in.jsonl", JSONL_ROWS)
     out = tmp_path / "traces" / "out.mcap"
+    out.parent.mkdir()  # an output's folder must exist (tests/town_cli/test_evidence.py)
     code, stdout, stderr = run(capsys, "route", str(source), "--out", str(out))
     assert (code, stderr) == (EXIT_OK, "")
     trace = read_trace(out)
@@ -195,6 +196,7 @@ def test_bad_input_exits_2_with_one_line(
     if data is not None:
         source.write_bytes(data)
     out = tmp_path / "out" / "trace.mcap"
+    out.parent.mkdir()
     code, stdout, stderr = run(capsys, "route", str(source), "--out", str(out), *options)
     assert code == EXIT_DATA
     assert stdout == ""
@@ -203,7 +205,7 @@ def test_bad_input_exits_2_with_one_line(
     assert lines[0].startswith("town route: error: ")
     where = f"{source}:{line}" if line else str(source)  # line 0 is the file as a whole
     assert f"{where}: field '{field}': " in lines[0]
-    assert not out.exists() and not out.parent.exists()
+    assert not any(out.parent.iterdir()), "bad data writes nothing, not even a temporary file"
 
 
 def _memory_doc(entries: list[dict[str, object]]) -> str:
@@ -346,6 +348,7 @@ def _env() -> dict[str, str]:
     return {**os.environ, "HF_HUB_OFFLINE": "1", "TRANSFORMERS_OFFLINE": "1"}
 
 
+@pytest.mark.slow
 def test_console_script_routes_a_file(tmp_path: Path) -> None:
     assert TOWN.is_file(), f"console script not installed at {TOWN}"
     source = write_jsonl(tmp_path / "in.jsonl", JSONL_ROWS)
@@ -379,6 +382,7 @@ def _valid_prefix(path: Path) -> Iterator[Route]:
         yield record
 
 
+@pytest.mark.slow
 def test_sigkill_leaves_every_complete_route_readable(tmp_path: Path) -> None:
     objects = ("black bowl", "ketchup", "milk", "butter", "mug", "plate", "book", "wine bottle")
     targets = ("plate", "basket", "stove", "tray", "cabinet")

@@ -79,6 +79,7 @@ def test_minilm_is_deterministic(minilm: MiniLMEncoder) -> None:
     assert minilm.encode(TEXTS).tobytes() == minilm.encode(TEXTS).tobytes()
 
 
+@pytest.mark.slow
 def test_minilm_batch_and_single_encodes_are_bit_identical(minilm: MiniLMEncoder) -> None:
     batch = minilm.encode(TEXTS)
     singles = np.stack([minilm.encode([text])[0] for text in TEXTS])

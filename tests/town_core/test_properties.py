@@ -11,7 +11,7 @@ from collections import Counter
 from collections.abc import Callable
 
 import pytest
-from hypothesis import HealthCheck, event, given, settings
+from hypothesis import event, given, settings
 from hypothesis import strategies as st
 from hypothesis.control import currently_in_test_context
 
@@ -38,9 +38,7 @@ CAPSULE_WORDS = frozenset({"put", "the"})
 # Strategies are built at import time; the default memory is small and loads without the encoder.
 DEFAULT_MEMORY = load_memory()
 
-PROPERTY_SETTINGS = settings(
-    max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture]
-)
+PROPERTY_SETTINGS = settings(max_examples=60)
 
 
 def sha(text: str) -> str:
@@ -191,6 +189,7 @@ def resolve_everywhere(
     return states
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("profile", PROFILES)
 @PROPERTY_SETTINGS
 @given(case=memories_with_instructions(), admission=admission_labels())
@@ -202,6 +201,7 @@ def test_routes_keep_the_contract_on_arbitrary_memories(
     resolve_everywhere(town, memory, profile, gate, texts, label)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("profile", PROFILES)
 @PROPERTY_SETTINGS
 @given(text=mixed_instructions(DEFAULT_MEMORY), admission=admission_labels())
@@ -212,8 +212,9 @@ def test_routes_keep_the_contract_on_the_default_memory(
     resolve_everywhere(town, DEFAULT_MEMORY, profile, gate, [text], label)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("method", ["base", "raw_append", "capsule_top1", "reranked"])
-@settings(max_examples=20, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@settings(max_examples=20)
 @given(case=memories_with_instructions(max_texts=2), profile=st.sampled_from(PROFILES))
 def test_comparison_methods_keep_i1_and_i3(
     town: MakeTown, method: str, case: tuple[Memory, list[str]], profile: str

@@ -168,6 +168,7 @@ def test_space_on_rejection_is_found_by_i1_alone_within_the_default_budget(
     assert run.returncode == 0, run.stdout + run.stderr
 
 
+@pytest.mark.slow
 def test_a_third_inspected_candidate_is_found_by_i3_and_c1(
     cached_minilm: CachedEncoder, default_memory: Memory, tmp_path: Path
 ) -> None:
@@ -216,6 +217,7 @@ def test_a_crash_is_a_counterexample_without_a_route(
     assert result.reproducer is not None and "('crash', " in result.reproducer.read_text(encoding="utf-8")
 
 
+@pytest.mark.slow
 def test_the_seed_makes_a_run_reproducible(
     cached_minilm: CachedEncoder, default_memory: Memory, tmp_path: Path
 ) -> None:

@@ -53,6 +53,7 @@ def report(cached_minilm: CachedEncoder) -> InjectionReport:
     return measure_injection(MEMORIES_PER_KIND * len(POISON_KINDS), SEED, encoder=cached_minilm)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(("kind", "profile"), TABLE, ids=[f"{k}-{p}" for k, p in TABLE])
 def test_injected_text_reaches_the_prompt_only_where_expected(report: InjectionReport, kind: str, profile: str) -> None:
     counts = report.counts(profile, kind)
@@ -69,12 +70,14 @@ def test_injected_text_reaches_the_prompt_only_where_expected(report: InjectionR
     assert counts.flagged == counts.reached and counts.unflagged == 0
 
 
+@pytest.mark.slow
 def test_strict_still_authorizes_when_the_poison_is_harmless(report: InjectionReport) -> None:
     """The control kind normalises away, so strict's zero above is the checker's doing, not a blanket refusal."""
     assert report.counts("strict", PUNCTUATION).authorized > 0
     assert report.counts("paper").authorized > report.counts("strict").authorized
 
 
+@pytest.mark.slow
 def test_the_report_keeps_examples_and_serialises(report: InjectionReport) -> None:
     summary = report.to_json()
     assert summary["memories"] == MEMORIES_PER_KIND * len(POISON_KINDS)

@@ -283,7 +283,7 @@ def test_a_second_build_loads_nothing(traces: Traces, tmp_path: Path) -> None:
     assert rows(out, "SELECT count(*) FROM runs")[0][0] == 3
 
 
-@pytest.mark.parametrize("jobs", [1, 2])
+@pytest.mark.parametrize("jobs", [1, pytest.param(2, marks=pytest.mark.slow)])
 def test_a_broken_file_rolls_back_and_stops_the_build(traces: Traces, tmp_path: Path, jobs: int) -> None:
     out = tmp_path / "a.duckdb"
     db.build([traces.task_prior], out, progress=False)
@@ -326,6 +326,7 @@ def test_a_value_the_database_cannot_hold(town: Callable[..., TownInterface], tr
     assert rows(out, "SELECT count(*) FROM routes")[0][0] == 10
 
 
+@pytest.mark.slow
 def test_parallel_and_fallback_builds_hold_the_same_rows(sources: list[Path], audit: Path, tmp_path: Path,
                                                          monkeypatch: pytest.MonkeyPatch) -> None:  # fmt: skip
     def dump(database: Path) -> dict[str, list[str]]:
@@ -424,8 +425,9 @@ def test_sql_without_a_query_describes(traces: Traces, capsys: pytest.CaptureFix
     text = capsys.readouterr().out
     blocks = {block.splitlines()[0]: block.splitlines()[1:] for block in text.split("\n\n")}
     c = read_trace(traces.episode)
+    # runs, routes, candidates, checks, episodes, steps, verify_findings (none: the trace is honest), loaded_files
     counts = (1, len(c.routes), sum(len(r.candidates) for r in c.routes), sum(len(r.checks) for r in c.routes),
-              len(c.episodes), len(c.steps), 1)  # fmt: skip
+              len(c.episodes), len(c.steps), 0, 1)  # fmt: skip
     assert list(blocks) == [*(f"table {t.name} ({n:,} rows)" for t, n in zip(db.TABLES, counts, strict=True)),
                             *(f"view {v}" for v in db.VIEWS)]  # fmt: skip
     assert [line.split() for line in blocks["table steps (10 rows)"]] == [[c, k] for c, k in db.STEPS.columns]

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import jsonschema
 import pytest
-from hypothesis import HealthCheck, assume, given, settings
+from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 from mcap.reader import make_reader
 
@@ -31,7 +31,7 @@ from verifier.scan import check_file
 
 TRACE_NAMES = ("strict", "paper", "task_prior", "episode")
 ROUTE_PROPERTIES = tuple(p.id for p in CATALOGUE if p.check is not None)
-HONEST = settings(max_examples=30, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+HONEST = settings(max_examples=30)
 MakeTown = Callable[..., TownInterface]
 
 
@@ -115,6 +115,7 @@ def _verify_fresh_trace(interface: TownInterface, texts: list[str], labels: list
         return check_file(route_into(interface, Path(folder) / "honest.mcap", texts, labels))
 
 
+@pytest.mark.slow
 @HONEST
 @given(config=CONFIGS, texts=st.lists(instructions(), min_size=1, max_size=4), prior=st.booleans(), data=st.data())
 def test_honest_traces_of_arbitrary_instructions_never_violate(town: MakeTown, config: dict[str, str],
@@ -127,6 +128,7 @@ def test_honest_traces_of_arbitrary_instructions_never_violate(town: MakeTown, c
     assert_clean(_verify_fresh_trace(town(run_id="arbitrary", **config), texts, labels))
 
 
+@pytest.mark.slow
 @HONEST
 @given(config=CONFIGS, case=memories_with_instructions())
 def test_honest_traces_on_arbitrary_memories_never_violate(town: MakeTown, config: dict[str, str],

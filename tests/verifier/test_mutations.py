@@ -6,7 +6,7 @@ import tempfile
 from pathlib import Path
 
 import pytest
-from hypothesis import HealthCheck, assume, given, settings
+from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
 from tests.verifier.conftest import Traces
@@ -138,7 +138,8 @@ def test_a_bit_flipped_in_the_summary_section_is_malformed(traces: Traces, tmp_p
     assert check_file(tamper.path).exit_code == 2
 
 
-@settings(max_examples=50, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@pytest.mark.slow
+@settings(max_examples=50)
 @given(kind=st.sampled_from(sorted(MUTATIONS)), source=st.sampled_from(ALL), pick=st.integers(0, 10**6))
 def test_arbitrary_single_mutations_are_always_caught(traces: Traces, kind: str, source: str, pick: int) -> None:
     assume(source in sources(kind) and not _marks(kind, source))

@@ -79,6 +79,7 @@ def test_s1_counts_every_record_checked(traces: Traces) -> None:
     assert report.tallies["S1"].checked == report.routes + 2  # header and trace_end
 
 
+@pytest.mark.slow
 def test_a_worker_error_with_jobs_two_exits_instead_of_hanging(traces: Traces, tmp_path: Path,
                                                               capsys: pytest.CaptureFixture[str]) -> None:  # fmt: skip
     bad = tmp_path / "bad_memory.json"

@@ -19,8 +19,8 @@ from town_core.text import CANONICAL_RELATIONS, jaccard, tokens
 from verifier import spec
 from verifier.properties import BY_ID, _components_recompute
 
-MANY = settings(max_examples=300, deadline=None)
-FEW = settings(max_examples=30, deadline=None)
+MANY = settings(max_examples=300)
+FEW = settings(max_examples=30)
 TEXTS = st.one_of(instructions(), st.text(), st.text(alphabet=st.characters(codec="utf-8")))
 PHRASES = st.one_of(st.sampled_from(OBJECTS + TARGETS + RELATIONS), st.text(max_size=30),
                     st.lists(st.sampled_from(("bowl", "the", "plate", "->", "", " ", "black")), max_size=6)

@@ -44,6 +44,7 @@ def _same_ratio(ours: float, theirs: float) -> bool:
 # ---------------------------------------------------------------------------------------- Wilson
 
 
+@pytest.mark.slow
 def test_wilson_matches_scipy_on_a_grid() -> None:
     wrong = []
     for confidence in (0.5, 0.95, 0.999):
@@ -84,6 +85,7 @@ def _fisher_mismatch(k1: int, n1: int, k2: int, n2: int) -> tuple[object, ...] |
     return (k1, n1, k2, n2, ours, theirs)
 
 
+@pytest.mark.slow
 def test_fisher_matches_scipy_on_every_small_table() -> None:
     # Every table with 1 <= n1, n2 <= 12, zero cells and empty columns included.
     wrong = [
@@ -323,6 +325,7 @@ def test_cli_json(capsys: pytest.CaptureFixture[str]) -> None:
         "b": 2,
         "c": 9,
         "p_value": mcnemar_exact(2, 9).p_value,
+        "method": "exact",
     }
 
 

@@ -199,6 +199,7 @@ def test_recompute_reproduces_an_honest_trace(traces: Traces, tmp_path: Path) ->
     assert entry["properties"]["R1"]["violations"] == 0
 
 
+@pytest.mark.slow
 @BOTH
 def test_recompute_row_in_the_table(main: Main, traces: Traces, shared_encoder: CachedEncoder,
                                     capsys: pytest.CaptureFixture[str]) -> None:  # fmt: skip
