@@ -16,6 +16,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 from schema.cli_support import Parser, run_guarded, stdout_closed
+from schema.container import DEFAULT_LIMITS, Limits
 from schema.errors import UsageError
 from schema.outputs import check_file_output, distinct_outputs
 from schema.paths import trace_files
@@ -26,7 +27,7 @@ if TYPE_CHECKING:
     from schema.signing import TrustedKeys
 
 # One file's work: path, recompute, memory, checkpoint, manifest.
-_Work = tuple[str, bool, str | None, str | None, str | None]
+_Work = tuple[str, bool, str | None, str | None, str | None, Limits]
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -40,21 +41,26 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--memory", help="with --recompute: the memory file the trace was made with")
     p.add_argument("--checkpoint", help="with --recompute: the open_clip checkpoint the trace was made with")
     p.add_argument("--manifest", help="with --recompute: the task_prior manifest file the trace was made with")
+    for name, default in (("max-chunk-bytes", DEFAULT_LIMITS.max_chunk_bytes),
+                          ("max-message-bytes", DEFAULT_LIMITS.max_message_bytes),
+                          ("max-total-bytes", DEFAULT_LIMITS.max_total_bytes)):  # fmt: skip
+        p.add_argument(f"--{name}", type=int, default=default, metavar="N",
+                       help=f"refuse (exit 2) a file past this bound (default {default})")  # fmt: skip
     p.add_argument("--trusted-key", action="append", metavar="PUBFILE",
                    help="A1: a public key (PEM) whose signature TRACE.sig.json is trusted; repeatable")  # fmt: skip
     p.add_argument("--require-signature", action="store_true",
                    help="with --trusted-key: a trace without TRACE.sig.json violates A1")  # fmt: skip
 
 
-def _check_one(args: tuple[str, bool, str | None, str | None, str | None]) -> FileReport:
+def _check_one(args: _Work) -> FileReport:
     # A worker's TownError (a recompute input mismatch, ...) pickles: the pool re-raises it in the
     # parent with its own class and fields.
-    path, recompute, memory, checkpoint, manifest = args
+    path, recompute, memory, checkpoint, manifest, limits = args
     if not recompute:
-        return check_file(path)
+        return check_file(path, limits=limits)
     from verifier.recompute import RecomputeInputs, Recomputer
 
-    return check_file(path, Recomputer(RecomputeInputs(memory, checkpoint, manifest)))
+    return check_file(path, Recomputer(RecomputeInputs(memory, checkpoint, manifest)), limits=limits)
 
 
 def _check_task(task: tuple[_Work, TrustedKeys | None, bool]) -> FileReport:
@@ -69,15 +75,24 @@ def _check_task(task: tuple[_Work, TrustedKeys | None, bool]) -> FileReport:
 
 def check_paths(files: Sequence[Path], jobs: int, *, recompute: bool = False, memory: str | None = None,
                 checkpoint: str | None = None, manifest: str | None = None, trusted: TrustedKeys | None = None,
-                require_signature: bool = False) -> Iterator[FileReport]:  # fmt: skip
+                require_signature: bool = False, limits: Limits = DEFAULT_LIMITS) -> Iterator[FileReport]:  # fmt: skip
     """Reports in file order; with jobs > 1, files are checked in parallel worker processes.
-    With `trusted` keys, A1 is checked too (`verifier.signatures`)."""
-    work = [((str(f), recompute, memory, checkpoint, manifest), trusted, require_signature) for f in files]
+    With `trusted` keys, A1 is checked too (`verifier.signatures`); `limits` bound each file's cost."""
+    work = [((str(f), recompute, memory, checkpoint, manifest, limits), trusted, require_signature) for f in files]
     if jobs <= 1 or len(work) == 1:
         yield from map(_check_task, work)
         return
     with get_context("spawn").Pool(min(jobs, len(work))) as pool:
         yield from pool.imap(_check_task, work)
+
+
+def _limits(args: argparse.Namespace) -> Limits:
+    values = {"max_chunk_bytes": args.max_chunk_bytes, "max_message_bytes": args.max_message_bytes,
+              "max_total_bytes": args.max_total_bytes}  # fmt: skip
+    for name, value in values.items():
+        if value < 1:
+            raise UsageError(f"--{name.replace('_', '-')} must be at least 1, got {value}")
+    return Limits(**values)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -104,7 +119,7 @@ def run(args: argparse.Namespace) -> int:
     distinct_outputs(json_out, args.junit)
     reports = list(check_paths(files, args.jobs, recompute=args.recompute, memory=args.memory,
                                checkpoint=args.checkpoint, manifest=args.manifest, trusted=trusted,
-                               require_signature=args.require_signature))  # fmt: skip
+                               require_signature=args.require_signature, limits=_limits(args)))  # fmt: skip
     print(render_table(reports))
     if args.json == "-":
         import json
