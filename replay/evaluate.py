@@ -305,10 +305,16 @@ def run_shard(
                     done(method, item.suite, item.axis, bool(record.success))
             finally:
                 env.close()
-    finally:
-        renderer.close()  # the worker's one GL context
+    except BaseException:
+        # A failed shard must not leave traces that read as complete: abort them (they verify as truncated).
+        for recorder in recorders:
+            recorder.abort()
+        raise
+    else:
         for recorder in recorders:
             recorder.close()
+    finally:
+        renderer.close()  # the worker's one GL context
 
 
 def _run_parallel(

@@ -17,6 +17,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from schema.outputs import PARTIAL_SUFFIX, OutputError, check_file_output, check_folder_output, publish
+from schema.writer import TraceWriter
 from town_core.interface import TownInterface
 from town_core.memory import load_memory
 from town_fuzz.oracle import Counterexample
@@ -96,10 +97,13 @@ def write_counterexamples(
         raise OutputError(folder, f"cannot create: {err.strerror or err}") from err
     stage = Path(tempfile.mkdtemp(dir=folder, prefix=".counterexample.", suffix=PARTIAL_SUFFIX))
     try:
-        with interface.open_trace(stage / TRACE_NAME) as writer:
-            for c in counterexamples:
-                if c.route is not None:
-                    writer.write(c.route)
+        # The shrunk routes were decided at arbitrary points of the search: they are numbered again,
+        # 1, 2, ..., so that the trace's route ids are consecutive as every trace's are (S1).
+        routes = [c.route for c in counterexamples if c.route is not None]
+        header = interface.header.model_copy(update={"first_route": 1})
+        with TraceWriter(stage / TRACE_NAME, header) as writer:
+            for n, route in enumerate(routes, start=1):
+                writer.write(route.model_copy(update={"route_id": f"{interface.route_prefix}-{n:06d}"}))
         write_reproducer(stage / REPRODUCER_NAME, interface, counterexamples, folder=folder)
         for name in (MEMORY_COPY_NAME, TRACE_NAME, REPRODUCER_NAME):
             if (stage / name).exists():
