@@ -28,9 +28,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import random
-import resource
 import statistics
 import subprocess
 import sys
@@ -40,7 +38,7 @@ from importlib.metadata import version
 from pathlib import Path
 from typing import Any
 
-from common import sources_digest
+from common import DISTRIBUTION, cpu_seconds, machine_facts, sources_digest
 
 # No project imports at module level: the parent stays small, and `--jobs 2` builds spawn pool
 # workers that re-import this module as __mp_main__.
@@ -67,25 +65,6 @@ NOTES = (
     "View latency: a fresh read-only connection, then `SELECT * FROM <view>` fetched in full; the first of the"
     " runs is included in the median.",
 )
-
-
-def machine_facts() -> dict[str, Any]:
-    """What the figures depend on: cores, platform, interpreter, library versions, load."""
-    return {
-        "cpu_count": os.cpu_count(),
-        "cpu_affinity": len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else None,
-        "platform": platform.platform(),
-        "machine": platform.machine(),
-        "python": platform.python_version(),
-        "versions": {name: version(name) for name in ("town", "duckdb", "numpy", "mcap", "pydantic")},
-        "loadavg_at_start": list(os.getloadavg()),
-    }
-
-
-def cpu_seconds() -> float:
-    """User and system CPU seconds of this process and its waited-for children so far."""
-    own, children = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
-    return own.ru_utime + own.ru_stime + children.ru_utime + children.ru_stime
 
 
 def in_subprocess(spec: dict[str, Any]) -> dict[str, Any]:
@@ -125,7 +104,7 @@ def cache_key(args: argparse.Namespace) -> dict[str, Any]:
     """What the cached files depend on; a mismatch regenerates them."""
     return {"generator": GENERATOR_VERSION, "routes": args.routes, "shards": args.shards,
             "states_per_cell": args.states_per_cell, "steps": args.steps, "flush_every": FLUSH_EVERY,
-            "town": version("town-vla"), "sources_sha256": sources_digest(SOURCES)}  # fmt: skip
+            "town": version(DISTRIBUTION), "sources_sha256": sources_digest(SOURCES)}  # fmt: skip
 
 
 def plan(args: argparse.Namespace) -> list[dict[str, Any]]:
@@ -182,9 +161,11 @@ def write_files(templates_path: Path, files: list[dict[str, Any]]) -> dict[str, 
     for spec in files:
         config = templates[f"{spec['method']}/{spec['profile']}"]
         routes = [Route.model_validate(r) for r in config["routes"]]
-        header = RunHeader.model_validate(config["header"])
+        # Copies of the 130 resolved routes under new ids: the verifier checks only that the ids are unique.
+        header = RunHeader.model_validate(config["header"]).model_copy(update={"routes_copied": True})
         target = Path(spec["path"])
         part = target.with_suffix(".part")
+        part.unlink(missing_ok=True)  # a killed run's leftover: the trace writer refuses to overwrite
         if spec["kind"] == "routes":
             header = header.model_copy(update={"shard": spec["shard"]})
             with TraceWriter(part, header, flush_every=FLUSH_EVERY) as writer:
@@ -322,7 +303,7 @@ def measure_export(db_path: Path, folder: Path) -> dict[str, Any]:
     from verifier import db
 
     started = time.perf_counter()
-    written = db.export_parquet(db_path, folder)
+    written = db.export_parquet(db_path, folder, force=True)  # the cache's folder of an earlier run
     seconds = time.perf_counter() - started
     return {"seconds": seconds, "bytes": {p.name: p.stat().st_size for p in written}}
 
@@ -472,7 +453,7 @@ def main(argv: list[str] | None = None) -> int:
         print(json.dumps(worker(json.loads(args.worker))))
         return 0
     started = time.perf_counter()
-    machine = machine_facts()
+    machine = machine_facts(("duckdb", "numpy", "mcap", "pydantic"))
     paths, manifest = ensure_traces(args)
     files = plan(args)
     episode_states = 28 * args.states_per_cell

@@ -18,7 +18,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import sys
 import tempfile
 import time
@@ -29,6 +28,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from common import machine_facts
 from tqdm import tqdm
 
 from schema.hashing import sha256_text
@@ -139,7 +139,7 @@ def rewrite(routes: Sequence[Route], header: RunHeader, path: Path, flush_every:
 
 def empty_trace_bytes(header: RunHeader, path: Path) -> int:
     """Size of a trace with no routes: the fixed cost (MCAP framing, schemas, header, TraceEnd)."""
-    TraceWriter(path, header).close()
+    TraceWriter(path, header, force=True).close()  # the same scratch name every round
     return path.stat().st_size
 
 
@@ -194,22 +194,6 @@ def time_render_hash(
     return [percentiles(times) for times in per_round], percentiles([t for times in per_round for t in times])
 
 
-def machine_facts() -> dict[str, Any]:
-    """What the figures depend on: cores, platform, interpreter, torch and its threads, load."""
-    import torch
-
-    return {
-        "cpu_count": os.cpu_count(),
-        "cpu_affinity": len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else None,
-        "platform": platform.platform(),
-        "machine": platform.machine(),
-        "python": platform.python_version(),
-        "torch": torch.__version__,
-        "torch_threads": torch.get_num_threads(),
-        "loadavg_at_start": list(os.getloadavg()),
-    }
-
-
 def build_variants(args: argparse.Namespace) -> list[tuple[Variant, TextEncoder | None]]:
     """The measured variants and the encoder each one gets (None: method=base loads none)."""
     model = MiniLMEncoder()
@@ -259,7 +243,7 @@ def print_table(report: dict[str, Any]) -> None:
     heads = [f"r{i + 1} {q}" for i in range(rounds) for q in ("p50", "p99")] + ["all p50", "all p99"]
     machine = report["machine"]
     print(
-        f"TOWN latency, microseconds | {machine['cpu_count']} CPUs, torch {machine['torch']} "
+        f"TOWN latency, microseconds | {machine['cpu_count']} CPUs, torch {machine['versions']['torch']} "
         f"({machine['torch_threads']} threads), python {machine['python']}, load {machine['loadavg_at_start'][0]:.2f}"
     )
     for entry in report["variants"]:
@@ -348,7 +332,9 @@ def main(argv: list[str] | None = None) -> int:
 
         torch.set_num_threads(args.torch_threads)
     started = time.perf_counter()
-    machine = machine_facts()
+    import torch
+
+    machine = {**machine_facts(("torch", "numpy")), "torch_threads": torch.get_num_threads()}
     instructions = [task.instruction for task in libero_tasks()]
     print("latency: loading MiniLM and building the interfaces", file=sys.stderr)
     built = build_variants(args)
@@ -363,7 +349,8 @@ def main(argv: list[str] | None = None) -> int:
         workdir = Path(tmp)
         for state in states:
             progress.set_postfix_str(f"warm-up {state.variant.name}")
-            run_decisions(state, instructions, args.warmup, workdir / "warmup.mcap", progress)
+            slug = state.variant.name.replace("/", "_")
+            run_decisions(state, instructions, args.warmup, workdir / f"{slug}_warmup.mcap", progress)
         for index in range(1, args.rounds + 1):
             for state in states:
                 progress.set_postfix_str(f"round {index} {state.variant.name}")

@@ -28,7 +28,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import resource
 import statistics
 import subprocess
@@ -40,7 +39,7 @@ from importlib.metadata import version
 from pathlib import Path
 from typing import Any
 
-from common import sources_digest
+from common import DISTRIBUTION, cpu_seconds, machine_facts, sources_digest
 
 # No project imports at module level: the measuring parent must stay small (a child's ru_maxrss
 # starts at its parent's peak RSS when it is forked, exec or not), and `--jobs 2` spawns pool
@@ -82,26 +81,6 @@ NOTES = (
 # ---------------------------------------------------------------------------------------------
 
 
-def machine_facts() -> dict[str, Any]:
-    """What the figures depend on: cores, platform, interpreter, library versions, load."""
-    total_kib = None
-    try:
-        with open("/proc/meminfo", encoding="ascii") as handle:
-            total_kib = int(handle.readline().split()[1])
-    except (OSError, ValueError, IndexError):
-        pass
-    return {
-        "cpu_count": os.cpu_count(),
-        "cpu_affinity": len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else None,
-        "memory_total_kib": total_kib,
-        "platform": platform.platform(),
-        "machine": platform.machine(),
-        "python": platform.python_version(),
-        "versions": {name: version(name) for name in ("town", "mcap", "pydantic", "zstandard", "jsonschema")},
-        "loadavg_at_start": list(os.getloadavg()),
-    }
-
-
 def vm_hwm() -> int | None:
     """This process's own peak RSS in KiB (/proc VmHWM: its address space only, nothing inherited)."""
     try:
@@ -112,12 +91,6 @@ def vm_hwm() -> int | None:
     except (OSError, ValueError):
         pass
     return None
-
-
-def cpu_seconds() -> float:
-    """User and system CPU seconds of this process and its waited-for children so far."""
-    own, children = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
-    return own.ru_utime + own.ru_stime + children.ru_utime + children.ru_stime
 
 
 def _maxrss() -> tuple[int, int]:
@@ -240,7 +213,7 @@ def cache_key(args: argparse.Namespace) -> dict[str, Any]:
         "paper_routes": args.paper_routes,
         "memory_sizes": memory_sizes(args.routes),
         "flush_every": FLUSH_EVERY,
-        "town": version("town-vla"),
+        "town": version(DISTRIBUTION),
         "sources_sha256": sources_digest(SOURCES),
     }
 
@@ -293,6 +266,9 @@ def generate(cache: Path, key: dict[str, Any], names: dict[str, Any], n_routes: 
 
     cache.mkdir(parents=True, exist_ok=True)
     (cache / "cache.json").unlink(missing_ok=True)
+    # The trace writer refuses to overwrite a file: clear the traces an earlier (or killed) run left.
+    for name in (names["all"], *names["shards"], *names["memory"].values(), names["paper"]):
+        (cache / name).unlink(missing_ok=True)
     started = time.perf_counter()
     print("verify_throughput: resolving the 130 LIBERO instructions (strict, paper)", file=sys.stderr)
     tasks = libero_tasks()
@@ -301,7 +277,8 @@ def generate(cache: Path, key: dict[str, Any], names: dict[str, Any], n_routes: 
     runs = {}
     for name, interface in (("strict", strict), ("paper", paper)):
         routes = [interface.resolve(t.instruction, input_id=f"{t.suite}/{t.task}").route for t in tasks]
-        runs[name] = (interface.header, routes)
+        # The files hold copies of these routes under new ids: the verifier checks only that the ids are unique.
+        runs[name] = (interface.header.model_copy(update={"routes_copied": True}), routes)
     resolve_seconds = time.perf_counter() - started
     total = 2 * n_routes + sum(memory_sizes(n_routes)[:-1]) + n_paper
 
@@ -482,7 +459,7 @@ def main(argv: list[str] | None = None) -> int:
         parser.error("--routes, --shards, --paper-routes and the repeats must be >= 1, and --shards <= --routes")
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
     started = time.perf_counter()
-    machine = machine_facts()
+    machine = machine_facts(("mcap", "pydantic", "zstandard", "jsonschema"))
     cache, key, names = args.cache_dir.resolve(), cache_key(args), file_names(args)
     manifest = None if args.regenerate else load_cache(cache, key, names)
     cached = manifest is not None
