@@ -5,7 +5,9 @@
 all read back; such a file lacks the `TraceEnd` and the MCAP footer. A flush reaches the
 operating system, not the disk: it survives a killed process, not a power cut; `close` fsyncs.
 
-Where the file goes (`schema.outputs.StreamedFile`): a new trace is created exclusively at its
+On a clean `close` the journal (one chunk per `flush_every` records) is compacted into large
+chunks in one atomic rename (`schema.compact`): ~1.3 KB a route while live, a few hundred bytes
+once closed. Where the file goes (`schema.outputs.StreamedFile`): a new trace is created exclusively at its
 path (an existing file is refused), so a killed writer's records are where readers look; with
 `force`, an existing file is replaced only by a complete trace, renamed over it on `close`.
 """
@@ -21,6 +23,7 @@ from typing import Any, TypeAlias, TypeVar, cast
 
 from mcap.writer import LIBRARY_IDENTIFIER, CompressionType, Writer
 
+from schema.compact import compact
 from schema.constants import (
     KIND_EPISODE,
     KIND_ROUTE,
@@ -54,7 +57,7 @@ class TraceWriter:
     """
 
     def __init__(self, path: StrPath, header: RunHeader, *, flush_every: int = 1, force: bool = False,
-                 inputs: Iterable[StrPath | None] = ()) -> None:  # fmt: skip
+                 inputs: Iterable[StrPath | None] = (), compact: bool = True) -> None:  # fmt: skip
         if flush_every < 1:
             raise ValueError(f"flush_every must be >= 1, got {flush_every}")
         self._path = os.fspath(path)
@@ -63,6 +66,8 @@ class TraceWriter:
         self._next_seq = 0
         self._unflushed = 0
         self._closed = False
+        self._compact = compact
+        self._library = f"town {header.software_version}"
         # Open for the writer's lifetime, not a block: closed by close() or abort().
         self._output = StreamedFile(self._path, force=force, inputs=inputs)
         self._file = self._output.file
@@ -140,8 +145,9 @@ class TraceWriter:
         self._unflushed = 0
 
     def close(self, **end_fields: object) -> TraceEnd | None:
-        """Write the `TraceEnd` with the per-kind counts and the MCAP footer, fsync, and (with
-        `force` over an existing file) rename the trace into place; returns the TraceEnd.
+        """Write the `TraceEnd` with the per-kind counts and the MCAP footer, compact (unless the
+        writer was made with `compact=False`), fsync, and (with `force` over an existing file)
+        rename the trace into place; returns the TraceEnd.
 
         Idempotent: closing a closed (or aborted) writer does nothing and returns None.
         """
@@ -155,6 +161,9 @@ class TraceWriter:
         try:
             self._emit(end)
             self._mcap.finish()  # type: ignore[no-untyped-call]
+            if self._compact:
+                self._file.flush()
+                compact(self._output.path, library=self._library)
         except BaseException:
             self._closed = True
             self._output.abort()

@@ -140,15 +140,16 @@ class TownInterface:
         """
         return self.header.model_copy(update={**update, "first_route": self._routes + 1})
 
-    def open_trace(self, path: str | Path, *, force: bool = False,
-                   inputs: Sequence[str | Path | None] = ()) -> TraceWriter:  # fmt: skip
+    def open_trace(self, path: str | Path, *, force: bool = False, inputs: Sequence[str | Path | None] = (),
+                   compact: bool = True) -> TraceWriter:  # fmt: skip
         """A trace writer for this interface's next routes, headed by `trace_header()`.
 
-        `path` must not exist unless `force`, nor be one of `inputs` (see `TraceWriter`).
+        `path` must not exist unless `force`, nor be one of `inputs`; `compact=False` keeps the
+        journal's one chunk per route after close (see `TraceWriter`).
         """
         from schema.io import TraceWriter
 
-        return TraceWriter(path, self.trace_header(), force=force, inputs=inputs)
+        return TraceWriter(path, self.trace_header(), force=force, inputs=inputs, compact=compact)
 
     def resolve(self, instruction: str, *, label: str | None = None, input_id: str | None = None) -> Resolution:
         """Resolve the prompt for one episode whose base instruction is `instruction`.

@@ -36,7 +36,7 @@ REPO_ROOT = Path(__file__).resolve().parents[2]
 
 def write_trace(path: Path, routes: int = 3, *, flush_every: int = 1) -> list[Route]:
     """A complete trace of `routes` routes; returns the stamped routes."""
-    with TraceWriter(path, make_header(), flush_every=flush_every) as writer:
+    with TraceWriter(path, make_header(), flush_every=flush_every, compact=False) as writer:
         return [writer.write(make_route(f"route-{i:04d}")) for i in range(routes)]
 
 
@@ -59,7 +59,7 @@ def collect(path: Path) -> tuple[list[Any], BaseException | None]:
 def test_every_record_kind_round_trips(tmp_path: Path) -> None:
     path = tmp_path / "run.mcap"
     header = make_header()
-    with TraceWriter(path, header) as writer:
+    with TraceWriter(path, header, compact=False) as writer:
         written = [writer.write(record) for record in make_body()]
     contents = read_trace(path)
     assert contents.header == header
@@ -75,7 +75,7 @@ def test_seq_is_stamped_and_trace_end_counts_kinds(tmp_path: Path) -> None:
     path = tmp_path / "run.mcap"
     body = make_body()
     assert all(record.seq == 0 for record in body)
-    with TraceWriter(path, make_header(), flush_every=2) as writer:
+    with TraceWriter(path, make_header(), flush_every=2, compact=False) as writer:
         stamped = [writer.write(record) for record in body]
         assert (writer.routes_written, writer.steps_written, writer.episodes_written) == (2, 2, 1)
         assert writer.records_written == 1 + len(body)
@@ -87,7 +87,7 @@ def test_seq_is_stamped_and_trace_end_counts_kinds(tmp_path: Path) -> None:
 
 
 def test_close_returns_the_trace_end_and_is_idempotent(tmp_path: Path) -> None:
-    writer = TraceWriter(tmp_path / "run.mcap", make_header())
+    writer = TraceWriter(tmp_path / "run.mcap", make_header(), compact=False)
     writer.write(make_episode())
     assert writer.close() == TraceEnd(seq=2, routes=0, steps=0, episodes=1)
     assert writer.closed and writer.close() is None
@@ -95,7 +95,7 @@ def test_close_returns_the_trace_end_and_is_idempotent(tmp_path: Path) -> None:
 
 def test_independent_mcap_reader_reads_every_message(tmp_path: Path) -> None:
     path = tmp_path / "run.mcap"
-    with TraceWriter(path, make_header()) as writer:
+    with TraceWriter(path, make_header(), compact=False) as writer:
         for record in make_body():
             writer.write(record)
     with open(path, "rb") as handle:
@@ -120,7 +120,7 @@ def test_independent_mcap_reader_reads_every_message(tmp_path: Path) -> None:
 
 def test_messages_are_compact_utf8_json(tmp_path: Path) -> None:
     path = tmp_path / "run.mcap"
-    with TraceWriter(path, make_header()) as writer:
+    with TraceWriter(path, make_header(), compact=False) as writer:
         route = writer.write(make_route(instruction="lege die Schüssel auf den Teller"))
     with open(path, "rb") as handle:
         data = [message.data for _, _, message in make_reader(handle).iter_messages()][1]
@@ -140,7 +140,7 @@ def test_messages_are_compact_utf8_json(tmp_path: Path) -> None:
 )
 def test_writer_refuses_header_and_end(tmp_path: Path, record: Any) -> None:
     with (
-        TraceWriter(tmp_path / "run.mcap", make_header()) as writer,
+        TraceWriter(tmp_path / "run.mcap", make_header(), compact=False) as writer,
         pytest.raises(TypeError, match="itself"),
     ):
         writer.write(record)
@@ -150,7 +150,7 @@ def test_nan_never_reaches_a_trace(tmp_path: Path) -> None:
     # The records refuse NaN when built; a NaN slipped in without validation is refused by the writer.
     with pytest.raises(ValueError, match="finite number"):
         make_step(action=(math.nan,))
-    with TraceWriter(tmp_path / "run.mcap", make_header()) as writer:
+    with TraceWriter(tmp_path / "run.mcap", make_header(), compact=False) as writer:
         sneaked = make_step().model_copy(update={"action": (math.nan,)})
         with pytest.raises(ValueError, match="step seq 1"):
             writer.write(sneaked)
@@ -159,17 +159,17 @@ def test_nan_never_reaches_a_trace(tmp_path: Path) -> None:
 
 
 def test_writer_refuses_writes_after_close_and_bad_flush_every(tmp_path: Path) -> None:
-    writer = TraceWriter(tmp_path / "run.mcap", make_header())
+    writer = TraceWriter(tmp_path / "run.mcap", make_header(), compact=False)
     writer.close()
     with pytest.raises(ValueError, match="closed"):
         writer.write(make_route())
     with pytest.raises(ValueError, match="flush_every"):
-        TraceWriter(tmp_path / "other.mcap", make_header(), flush_every=0)
+        TraceWriter(tmp_path / "other.mcap", make_header(), flush_every=0, compact=False)
 
 
 def test_exception_in_with_block_leaves_a_truncated_file(tmp_path: Path) -> None:
     path = tmp_path / "run.mcap"
-    with pytest.raises(KeyError), TraceWriter(path, make_header(), flush_every=10) as writer:
+    with pytest.raises(KeyError), TraceWriter(path, make_header(), flush_every=10, compact=False) as writer:
         writer.write(make_route("route-a"))
         writer.write(make_route("route-b"))
         raise KeyError("boom")
@@ -187,7 +187,7 @@ import os, sys
 from schema.io import TraceWriter
 from schema.records import Route, RunHeader
 path, header, route, count, flush_every = sys.argv[1:]
-writer = TraceWriter(path, RunHeader.model_validate_json(header), flush_every=int(flush_every))
+writer = TraceWriter(path, RunHeader.model_validate_json(header), flush_every=int(flush_every), compact=False)
 for i in range(int(count)):
     writer.write(Route.model_validate_json(route).model_copy(update={"route_id": f"route-{i}"}))
 os._exit(0)
@@ -221,7 +221,7 @@ def test_killed_writer_leaves_every_flushed_record(
 
 def test_copy_of_an_open_trace_reads_as_truncated(tmp_path: Path) -> None:
     path, copy = tmp_path / "live.mcap", tmp_path / "copy.mcap"
-    with TraceWriter(path, make_header()) as writer:
+    with TraceWriter(path, make_header(), compact=False) as writer:
         written = [writer.write(make_route(f"route-{i}")) for i in range(4)]
         shutil.copyfile(path, copy)
     seen, error = collect(copy)
@@ -341,7 +341,7 @@ def wrong_profile(path: Path) -> None:
 
 
 def wrong_schema_version(path: Path) -> None:
-    with TraceWriter(path, make_header(schema_version="2.0")):
+    with TraceWriter(path, make_header(schema_version="2.0"), compact=False):
         pass
 
 

@@ -18,7 +18,7 @@ from verifier.scan import check_file
 @pytest.fixture()
 def trace(tmp_path: Path) -> Path:
     path = tmp_path / "full.mcap"
-    with TraceWriter(path, make_header()) as writer:
+    with TraceWriter(path, make_header(), compact=False) as writer:
         for i in range(40):
             writer.write(make_route(route_id=f"run-2024-05-01-libero-{i + 1:06d}", input_id=f"in-{i}"))
     return path

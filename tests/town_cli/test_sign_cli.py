@@ -190,7 +190,7 @@ def _library_byte(folder: Path) -> None:
 
 
 def _chunk_byte(folder: Path) -> None:
-    forge.flip_byte_in_chunk(folder / "run.mcap", folder / "run.mcap")
+    forge.flip_byte_in_chunk(folder / "run.mcap", folder / "run.mcap", chunk=0)  # a closed trace: one compacted chunk
 
 
 def _other_key(folder: Path) -> None:

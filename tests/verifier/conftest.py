@@ -87,7 +87,7 @@ def route_into(interface: TownInterface, path: Path, instructions: list[str],
                labels: list[str | None] | None = None) -> Path:  # fmt: skip
     """Resolve every instruction with `interface`, writing each route into a new trace at `path`."""
     labels = labels or [None] * len(instructions)
-    with interface.open_trace(path) as writer:
+    with interface.open_trace(path, compact=False) as writer:
         for i, (text, label) in enumerate(zip(instructions, labels, strict=True)):
             writer.write(interface.resolve(text, label=label, input_id=f"in-{i}").route)
     return path
@@ -127,7 +127,7 @@ def episode_trace(town: Callable[..., TownInterface], trace_dir: Path) -> Path:
     interface = town(profile="strict", run_id="episodes")
     header = interface.header.model_copy(update={"policy": POLICY})
     texts = libero_instructions()[:: len(libero_instructions()) // len(EPISODE_STEPS)][: len(EPISODE_STEPS)]
-    with TraceWriter(path, header) as writer:
+    with TraceWriter(path, header, compact=False) as writer:
         for e, (text, n) in enumerate(zip(texts, EPISODE_STEPS, strict=True)):
             route = interface.resolve(text, input_id=f"episode-{e}").route
             writer.write(route)

@@ -555,8 +555,10 @@ def chunk_payloads(path: Path) -> list[ChunkSpan]:
 
 
 def _data_chunks(path: Path) -> Iterator[ChunkSpan]:
-    # The first chunk holds the header; damage after it, so routes read before it are counted.
-    yield from chunk_payloads(path)[1:]
+    # A journal's first chunk holds the header; damage after it, so routes read before it are
+    # counted. A compacted trace may be one chunk: then the damage is in it.
+    spans = chunk_payloads(path)
+    yield from spans[1:] if len(spans) > 1 else spans
 
 
 def truncate(src: Path, dst: Path, pick: int = 0) -> Tamper:

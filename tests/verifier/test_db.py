@@ -50,7 +50,7 @@ def write_arm(interface: TownInterface, path: Path, name: str) -> Path:
     header = interface.header.model_copy(update={"policy": POLICY})
     texts = libero_instructions()
     states = STATES_PER_CELL + (1 if name == "town" else 0)
-    with TraceWriter(path, header) as writer:
+    with TraceWriter(path, header, compact=False) as writer:
         n = 0
         for suite, axis in CELLS:
             for k in range(states):
@@ -317,7 +317,7 @@ def _readable_routes(path: Path) -> Iterator[object]:
 def test_a_value_the_database_cannot_hold(town: Callable[..., TownInterface], traces: Traces, tmp_path: Path) -> None:
     interface = town(run_id="bigseed")
     path = tmp_path / "bigseed.mcap"
-    with TraceWriter(path, interface.header) as writer:
+    with TraceWriter(path, interface.header, compact=False) as writer:
         route = writer.write(interface.resolve("put the black bowl on the plate").route)
         writer.write(Episode(episode_id="e", route_id=route.route_id, backend="test", seed=2**70, steps=0))
     out = tmp_path / "a.duckdb"

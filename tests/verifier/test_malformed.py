@@ -73,7 +73,7 @@ def foreign_profile(traces: Traces, dst: Path) -> Path:
 
 def writer_aborted(traces: Traces, dst: Path) -> Path:
     contents = read_trace(traces.task_prior)
-    writer = TraceWriter(dst, contents.header)
+    writer = TraceWriter(dst, contents.header, compact=False)
     for route in contents.routes[:4]:
         writer.write(route)
     writer.abort()
