@@ -10,6 +10,7 @@ the property, one line each. The file-level properties (S1 structure, I2 episode
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -201,25 +202,34 @@ def _c2(route: Route, header: RunHeader) -> list[str]:
     return reasons
 
 
+@functools.lru_cache(maxsize=1 << 16)
+def _expected_components(context: tuple[str, str, str], y: tuple[str, str], x_obj: str, x_tgt: str
+                         ) -> tuple[tuple[str, str], tuple[float, float, float, int, int]]:  # fmt: skip
+    """ParseContext of a logged context, and the components the logged parses give (memoised: a
+    trace repeats the same memory contexts and task phrases route after route)."""
+    y_obj, _, y_tgt = spec.context_signature(*context)
+    m_obj, m_tgt = spec.jaccard(x_obj, y[0]), spec.jaccard(x_tgt, y[1])
+    m_ctx = spec.jaccard(f"{x_obj} -> {x_tgt}", f"{y[0]} -> {y[1]}")
+    return (y_obj, y_tgt), (m_obj, m_tgt, m_ctx, int(bool(y[0]) and m_obj == 0.0), int(bool(y[1]) and m_tgt == 0.0))
+
+
+_COMPONENTS = ("m_obj", "m_tgt", "m_ctx", "r_obj", "r_tgt")
+
+
 def _components_recompute(c: Candidate, i: int, x_obj: str, x_tgt: str) -> list[str]:
     reasons = []
     if c.clip_rank != i + 1:
         reasons.append(f"candidate {i} has clip_rank {c.clip_rank}")
-    y_obj, _, y_tgt = spec.context_signature(c.context.object, c.context.relation, c.context.target)
-    if (c.y_obj, c.y_tgt) != (y_obj, y_tgt):
+    parsed, expected = _expected_components((c.context.object, c.context.relation, c.context.target),
+                                            (c.y_obj, c.y_tgt), x_obj, x_tgt)  # fmt: skip
+    if (c.y_obj, c.y_tgt) != parsed:
         reasons.append(f"{c.entry_id}: parsed context ({c.y_obj!r}, {c.y_tgt!r}) is not ParseContext of its logged "
-                       f"context ({y_obj!r}, {y_tgt!r})")  # fmt: skip
-    m_obj, m_tgt = spec.jaccard(x_obj, c.y_obj), spec.jaccard(x_tgt, c.y_tgt)
-    expected = {
-        "m_obj": m_obj,
-        "m_tgt": m_tgt,
-        "m_ctx": spec.jaccard(f"{x_obj} -> {x_tgt}", f"{c.y_obj} -> {c.y_tgt}"),
-        "r_obj": int(bool(c.y_obj) and m_obj == 0.0),
-        "r_tgt": int(bool(c.y_tgt) and m_tgt == 0.0),
-    }
-    for name, value in expected.items():
-        if getattr(c, name) != value:
-            reasons.append(f"{c.entry_id}: {name} is {getattr(c, name)!r}, the logged parses give {value!r}")
+                       f"context {parsed!r}")  # fmt: skip
+    logged = (c.m_obj, c.m_tgt, c.m_ctx, c.r_obj, c.r_tgt)
+    if logged != expected:
+        for name, value, want in zip(_COMPONENTS, logged, expected, strict=True):
+            if value != want:
+                reasons.append(f"{c.entry_id}: {name} is {value!r}, the logged parses give {want!r}")
     return reasons
 
 

@@ -33,7 +33,9 @@ from verifier.properties import CATALOGUE, w1_is_violation, w1_reasons
 from verifier.results import FileReport
 from verifier.route_ids import RouteNumbering
 
-# A route-level recomputation (R1): reasons a route does not reproduce.
+# The catalogue's per-route properties, in catalogue order.
+ROUTE_CHECKS = tuple((p.id, p.check) for p in CATALOGUE if p.check is not None)
+# A route-level recomputation (R1): reasons a route does not reproduce; a reason with `warning = True` is a warning.
 Recompute = Callable[[Route, RunHeader], list[str]]
 
 
@@ -61,6 +63,8 @@ class _State:
     routes_in_episodes: set[str] = field(default_factory=set)
     last_route_id: str | None = None
     headless: bool = False
+    # Routes counted but not checked (no usable run header before them).
+    headless_routes: int = 0
     # (topic, schema name, schema bytes) already compared with the shipped schemas.
     schemas_checked: set[tuple[str, str, bytes]] = field(default_factory=set)
 
@@ -91,6 +95,9 @@ def check_file(path: str | os.PathLike[str], recompute: Recompute | None = None,
     else:
         if not state.ended:
             state.s1(None, "no trace_end record: the file was truncated or its writer never closed it", True)
+    # Every route is checked for every per-route property: counted once here, not per route.
+    for property_id, _ in ROUTE_CHECKS:
+        report.tally(property_id).checked += state.routes - state.headless_routes
     report.checked("S2")
     for finding in container.findings:
         report.add("S2", None, finding)
@@ -147,6 +154,7 @@ def _message(state: _State, message: ContainerMessage, recompute: Recompute | No
         state.headless = True
         # Unchecked without a header, but counted, so that the trace_end comparison stays meaningful.
         state.routes += isinstance(record, Route)
+        state.headless_routes += isinstance(record, Route)
         state.steps += isinstance(record, Step)
         state.episodes += isinstance(record, Episode)
     elif isinstance(record, Route):
@@ -196,20 +204,18 @@ def _route(state: _State, route: Route, recompute: Recompute | None) -> None:
     header, report = state.header, state.report
     state.routes += 1
     state.last_route_id = route.route_id
-    for prop in CATALOGUE:
-        if prop.check is None:
-            continue
-        report.checked(prop.id)
-        if prop.id == "W1":
+    for property_id, check in ROUTE_CHECKS:
+        if property_id == "W1":
             for reason in w1_reasons(route, header):
                 report.add("W1", route.route_id, reason, warning=not w1_is_violation(header))
             continue
-        for reason in prop.check(route, header):
-            report.add(prop.id, route.route_id, reason)
+        for reason in check(route, header):
+            report.add(property_id, route.route_id, reason)
     if recompute is not None:
         report.checked("R1")
         for reason in recompute(route, header):
-            report.add("R1", route.route_id, reason)
+            # verifier.recompute.R1Warning: a margin inside the float tolerance.
+            report.add("R1", route.route_id, reason, warning=getattr(reason, "warning", False))
     if state.numbering is None:
         state.numbering = RouteNumbering(header.run_id, header.route_prefix, header.first_route, header.routes_copied)
     problem = state.numbering.add(route.route_id)
