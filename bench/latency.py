@@ -28,6 +28,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import routing_speed
 from common import machine_facts
 from tqdm import tqdm
 
@@ -322,6 +323,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--uncached-decisions", type=int, default=100, help="decisions per round, uncached encoder")
     parser.add_argument("--warmup", type=int, default=50)
     parser.add_argument("--torch-threads", type=int, default=None, help="torch.set_num_threads (default: torch's)")
+    parser.add_argument("--routing-instructions", type=int, default=300, help="distinct instructions, routing section")
+    parser.add_argument("--routing-decisions", type=int, default=40, help="uncached decisions per round and variant")
+    parser.add_argument("--burners", type=int, default=2, help="busy processes for the loaded measurement (0: skip)")
+    parser.add_argument("--startup-repeat", type=int, default=3)
+    parser.add_argument("--routing-only", action="store_true", help="only the routing section (issue 13)")
     parser.add_argument("--out", type=Path, default=Path("bench/out/latency.json"))
     args = parser.parse_args(argv)
     if min(args.rounds, args.decisions, args.uncached_decisions) < 1 or args.warmup < 0:
@@ -335,6 +341,16 @@ def main(argv: list[str] | None = None) -> int:
     import torch
 
     machine = {**machine_facts(("torch", "numpy")), "torch_threads": torch.get_num_threads()}
+    print("latency: routing section (uncached, busy, route_all, start-up)", file=sys.stderr)
+    routing = routing_speed.measure(args)
+    if args.routing_only:
+        routing_speed.print_report(routing)
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        args.out.write_text(json.dumps({"machine": machine, "routing": routing}, indent=1) + "\n", encoding="utf-8")
+        print(f"\nreport: {args.out}")
+        return 0
+    if args.torch_threads is None:
+        torch.set_num_threads(os.cpu_count() or 1)  # the protocol below keeps torch's own default
     instructions = [task.instruction for task in libero_tasks()]
     print("latency: loading MiniLM and building the interfaces", file=sys.stderr)
     built = build_variants(args)
@@ -380,9 +396,11 @@ def main(argv: list[str] | None = None) -> int:
         "variants": list(entries.values()),
         "baseline_render_hash": {"rounds": direct_rounds, "pooled": direct_pooled},
         "ratios": ratios(entries, float(direct_pooled["p50_ns"])),
+        "routing": routing,
         "wall_seconds": round(time.perf_counter() - started, 1),
     }
     print_table(report)
+    routing_speed.print_report(routing)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(report, indent=1) + "\n", encoding="utf-8")
     print(f"\nreport: {args.out} ({report['wall_seconds']} s)")

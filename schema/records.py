@@ -313,6 +313,23 @@ class Timings(_Record):
     """Rendering the Base and resolved prompts and hashing them."""
 
 
+class Margins(_Record):
+    """How far each choice a route made from floating-point values was from going the other way.
+
+    Gaps between two entries with the same memory description are left out: their vectors, hence
+    their similarities, are identical in every run, and their order is fixed by memory position.
+    None where there is no such choice (fewer than two candidates, nothing left out, no scores).
+    R1 (`town verify --recompute`) warns about a route with a margin inside its float tolerance.
+    """
+
+    retrieval: float | None = Field(default=None, ge=0)
+    """Smallest similarity gap between a retrieved candidate and a memory entry left out of the top K."""
+    clip_order: float | None = Field(default=None, ge=0)
+    """Smallest similarity gap between consecutive candidates (it decides `clip_rank`)."""
+    score_order: float | None = Field(default=None, ge=0)
+    """Smallest score gap between consecutive entries of `order` (reranking methods only)."""
+
+
 class Route(_Record):
     """One prompt-authority decision: inputs, proposals, checks, and the resolved prompt."""
 
@@ -372,6 +389,9 @@ class Route(_Record):
     """Slow-path work done."""
     timings: Timings
     """Per-stage wall-clock times."""
+    margins: Margins | None = None
+    """Distance of the route's similarity- and score-decided choices from a tie (schema 1.3; None for
+    bypass routes and in older traces)."""
 
 
 # ---------------------------------------------------------------------------------------------

@@ -9,7 +9,7 @@ from collections import Counter
 from schema.cli_support import EXIT_OK
 from schema.outputs import check_file_output
 from town_cli.keys import add_sign_option
-from town_core.options import add_profile_arguments, add_routing_arguments, config_from_args
+from town_core.options import add_profile_arguments, add_routing_arguments, add_threads_argument, config_from_args
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -19,6 +19,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--force", action="store_true", help="overwrite --out if it exists")
     add_profile_arguments(p)
     add_routing_arguments(p)
+    add_threads_argument(p)
     add_sign_option(p)
 
 
@@ -41,7 +42,7 @@ def run(args: argparse.Namespace) -> int:
         key = load_signing_key(sign)
         check_signature_outputs([out], key, force=args.force)
     inputs = read_inputs(args.input)
-    interface = TownInterface(config)
+    interface = TownInterface(config, threads=args.threads)
     counts = route_all(interface, inputs, out, source=args.input, force=args.force)
     print_counts(f"{len(inputs)} routes -> {out}", counts)
     if key is not None:

@@ -29,6 +29,7 @@ from schema.records import (
     Candidate,
     Capsule,
     Check,
+    Margins,
     MemoryInfo,
     Route,
     RouteState,
@@ -41,8 +42,9 @@ from town_core.admission import build_admission
 from town_core.cascade import check_reasons, run_cascade
 from town_core.config import TownConfig
 from town_core.controls import CONTROL_METHODS, control_fields, meaningless_text, wrong_field
-from town_core.encoders import CachedEncoder, TextEncoder, build_encoder
+from town_core.encoders import CachedEncoder, TextEncoder, build_encoder, set_threads
 from town_core.index import MemoryIndex
+from town_core.margins import adjacent_gap, boundary_gap
 from town_core.memory import Memory, load_memory
 from town_core.parser import parse_context, parse_task, signature, task_signature
 from town_core.render import prompt_renderer, render_capsule
@@ -50,6 +52,9 @@ from town_core.score import Components, components, rerank, score
 
 if TYPE_CHECKING:
     from schema.io import TraceWriter
+
+# Entries fetched beyond the top K to measure the retrieval margin (widened past exact ties).
+MARGIN_WINDOW = 4
 
 
 class InstructionError(DataError):
@@ -93,22 +98,28 @@ class TownInterface:
         encoder: TextEncoder | None = None,
         run_id: str | None = None,
         route_prefix: str | None = None,
+        threads: int | None = None,
     ) -> None:
         """Load memory, encoder and index for `config`; `memory`/`encoder` override what it names.
 
         Route ids are `<route_prefix>-<n>` (default prefix: the run id); shards of one run give each
-        interface its own prefix so that route ids stay unique across the run.
+        interface its own prefix so that route ids stay unique across the run. `threads` sets
+        torch's thread count for the process before the first encode (None: the encoder's default,
+        `town_core.encoders.DEFAULT_THREADS` for MiniLM).
         """
         self.config = config or TownConfig()
         self._render = prompt_renderer(self.config.renderer)
         self.admission = build_admission(self.config.admission, self.config.manifest)
         self.memory = memory if memory is not None else load_memory(self.config.memory)
         self._contexts = {e.id: parse_context(e.context) for e in self.memory.entries}
+        self._descriptions = {e.id: e.description for e in self.memory.entries}
         self.encoder: TextEncoder | None = None
         self._index: MemoryIndex | None = None
         if self.config.method != "base":
             if encoder is None:
                 encoder = CachedEncoder(build_encoder(self.config.encoder, self.config.encoder_checkpoint))
+            if threads is not None:
+                set_threads(threads)
             self.encoder = encoder
             vectors = self.encoder.encode([e.description for e in self.memory.entries])
             ids = [e.id for e in self.memory.entries]
@@ -151,6 +162,20 @@ class TownInterface:
 
         return TraceWriter(path, self.trace_header(), force=force, inputs=inputs, compact=compact)
 
+    def prefetch(self, instructions: Sequence[str]) -> int:
+        """Encode the distinct `instructions` in batches now, so that resolving them hits the cache.
+
+        Only a `CachedEncoder` keeps the vectors (the default encoder is one); with any other
+        encoder, or for `base`, this does nothing. Routes are the same as without it: the
+        encoders give a text the same vector in a batch as alone. Returns the texts encoded.
+        """
+        if not isinstance(self.encoder, CachedEncoder):
+            return 0
+        before = self.encoder.misses
+        # An instruction that is not UTF-8 is left to `resolve`, which refuses it with InstructionError.
+        self.encoder.encode([text for text in dict.fromkeys(instructions) if _is_utf8(text)])
+        return self.encoder.misses - before
+
     def resolve(self, instruction: str, *, label: str | None = None, input_id: str | None = None) -> Resolution:
         """Resolve the prompt for one episode whose base instruction is `instruction`.
 
@@ -173,8 +198,9 @@ class TownInterface:
         chosen: int | None = None
         capsule: Capsule | None = None
         appended: str | None = None
+        margins: Margins | None = None
         if admitted:
-            candidates, order = self._propose(instruction, task_sig, clock, laps)
+            candidates, order, margins = self._propose(instruction, task_sig, clock, laps)
             # strict renders from the task's own parse: one capsule for every candidate, rendered
             # (and parsed back for its signature) once, before anyone is inspected.
             own = self._task_capsule(task_sig) if self._strict_town else None
@@ -239,9 +265,14 @@ class TownInterface:
                 resolutions=1,
             ),
             timings=Timings(**laps),
+            margins=margins,
         )
         return Resolution(
-            resolved_instruction=resolved, prompt=prompt, prompt_sha256=route.resolved_prompt_sha256, state=state, route=route
+            resolved_instruction=resolved,
+            prompt=prompt,
+            prompt_sha256=route.resolved_prompt_sha256,
+            state=state,
+            route=route,
         )
 
     @property
@@ -250,12 +281,12 @@ class TownInterface:
 
     def _propose(
         self, instruction: str, task_sig: Signature, clock: _Stopwatch, laps: dict[str, int]
-    ) -> tuple[tuple[Candidate, ...], tuple[str, ...]]:
-        """One retrieval of K candidates, their score components, and the inspection order."""
+    ) -> tuple[tuple[Candidate, ...], tuple[str, ...], Margins]:
+        """One retrieval of K candidates, their score components, the inspection order, and its margins."""
         assert self.encoder is not None and self._index is not None
         query = self.encoder.encode([instruction])[0]
         laps["encode_ns"] = clock.lap()
-        hits = self._index.search(query, self.config.top_k)
+        hits, left_out = self._retrieve(query)
         laps["retrieve_ns"] = clock.lap()
         scoring = self.config.method in RERANKING_METHODS
         candidates = []
@@ -270,8 +301,34 @@ class TownInterface:
             order = tuple(candidates[i].entry_id for i in positions)
         else:
             order = tuple(c.entry_id for c in candidates)
+        by_id = {c.entry_id: c for c in candidates}
+        keyed = [(similarity, self._descriptions[entry_id]) for entry_id, similarity in hits]
+        margins = Margins(
+            retrieval=boundary_gap(keyed, [(s, self._descriptions[e]) for e, s in left_out]),
+            clip_order=adjacent_gap(keyed),
+            score_order=adjacent_gap([(by_id[e].score or 0.0, self._descriptions[e]) for e in order])
+            if scoring
+            else None,
+        )
         laps["score_ns"] = clock.lap()
-        return tuple(candidates), order
+        return tuple(candidates), order, margins
+
+    def _retrieve(self, query: np.ndarray) -> tuple[list[tuple[str, float]], list[tuple[str, float]]]:
+        """The top K (id, similarity), and the next few entries left out (for the retrieval margin).
+
+        The window widens while everything in it has the K-th entry's description: those are exact
+        ties, and the margin is to the first entry that differs.
+        """
+        assert self._index is not None
+        k, n = self.config.top_k, len(self._index)
+        fetch = k + MARGIN_WINDOW
+        while True:
+            found = self._index.search(query, fetch)
+            hits, left_out = found[:k], found[k:]
+            last = self._descriptions[hits[-1][0]] if hits else None
+            if fetch >= n or any(self._descriptions[e] != last for e, _ in left_out):
+                return hits, left_out
+            fetch = min(n, 2 * fetch)
 
     def _candidate(self, entry_id: str, c: Components, context: Signature, value: float | None) -> Candidate:
         return Candidate(
@@ -322,6 +379,14 @@ class TownInterface:
     def _context_capsule(self, entry_id: str) -> Capsule | None:
         """paper and the comparison methods: the capsule rendered from a retrieved context."""
         return _capsule(self._contexts[entry_id], "context")
+
+
+def _is_utf8(text: str) -> bool:
+    try:
+        text.encode("utf-8")
+    except UnicodeEncodeError:
+        return False
+    return True
 
 
 def _capsule(fields: Signature, fields_from: Literal["task", "context", "control"]) -> Capsule | None:

@@ -2,7 +2,7 @@
 
 `town route`, `town eval`, `town fuzz` and `town import` each take a subset: the profile group
 (profile, renderer, memory) everywhere, the routing group (method, admission, manifest, encoder,
-checkpoint) where the command resolves with one configurable method.
+checkpoint) where the command resolves with one configurable method; `--threads` where it encodes.
 """
 
 from __future__ import annotations
@@ -28,8 +28,31 @@ def add_routing_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--method", default="town", help=f"one of {', '.join(METHODS)} (default: town)")
     p.add_argument("--admission", default="always_on", help=f"one of {', '.join(GATES)} (default: always_on)")
     p.add_argument("--manifest", default=None, help="task_prior manifest: built-in name or path (default: five-suite)")
-    p.add_argument("--encoder", default="minilm", help="minilm (default) or open_clip:<ARCH>")
+    p.add_argument("--encoder", default="minilm", help="minilm (default: float32), minilm:float64 or open_clip:<ARCH>")
     p.add_argument("--checkpoint", default=None, help="local checkpoint for an open_clip encoder")
+
+
+def add_threads_argument(p: argparse.ArgumentParser) -> None:
+    """--threads: torch's thread count for encoding (default `town_core.encoders.DEFAULT_THREADS`)."""
+    from town_core.encoders import DEFAULT_THREADS
+
+    p.add_argument(
+        "--threads",
+        type=_positive_int,
+        default=DEFAULT_THREADS,
+        metavar="N",
+        help=f"torch threads for the text encoder (default: {DEFAULT_THREADS}; more only helps on idle cores)",
+    )
+
+
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {value}")
+    return value
 
 
 def config_from_args(args: argparse.Namespace, **fixed: Any) -> TownConfig:

@@ -2,8 +2,11 @@
 
 This is the one part of the verifier that imports `town_core`. It refuses, with a usage error,
 when the memory, encoder weights or manifest at hand do not hash to what the run header records:
-a recomputation against other inputs would prove nothing. Decisions (order, checks, state,
-capsule, prompts, hashes) must match exactly; similarities and scores within `FLOAT_TOLERANCE`.
+a recomputation against other inputs would prove nothing. Decisions (candidates and their clip
+ranks, order, checks, state, capsule, prompts, hashes) must match exactly; similarities, scores
+and margins within `FLOAT_TOLERANCE`. A route whose recomputed margins (`Route.margins`) are so
+small that values within that tolerance could decide otherwise is reproduced here, but might not be
+elsewhere: it gets an R1 warning (an `R1Warning` finding), not a silent pass.
 """
 
 from __future__ import annotations
@@ -15,10 +18,20 @@ from schema.errors import UsageError
 from schema.hashing import sha256_json
 from schema.records import Route, RunHeader
 
-# float32 embeddings recomputed on another machine may differ in the last bits.
-FLOAT_TOLERANCE = 1e-5
-_FLOAT_FIELDS = frozenset({"similarity", "score"})
+# How far a recomputed similarity (or score, or margin) may stray from the logged one. Measured
+# over the 1,105 distinct LIBERO-Plus instructions against the 48 memory entries (53,040 pairs),
+# float32 MiniLM similarities differ from float64 ones by at most 6.6e-7, and float32 with 2 threads
+# from float32 with 1 by at most 5.4e-7; float64 traces recompute exactly. A margin (a gap between
+# two such values) can therefore close by up to twice this: `margin_warnings`.
+FLOAT_TOLERANCE = 1e-6
+_FLOAT_FIELDS = frozenset({"similarity", "score", "retrieval", "clip_order", "score_order"})
 _IGNORED = {"seq", "route_id", "timings"}
+
+
+class R1Warning(str):
+    """An R1 finding that is a warning (a margin inside the tolerance), not a violation."""
+
+    warning = True
 
 
 class RecomputeError(UsageError):
@@ -85,7 +98,40 @@ class Recomputer:
             reasons += shipped_configuration_problems(header)
         interface = _interface(header, key, self.inputs)
         again = interface.resolve(route.instruction, label=route.label, input_id=route.input_id).route
-        return reasons + diff_routes(route.model_dump(mode="json"), again.model_dump(mode="json"))
+        logged, recomputed = route.model_dump(mode="json"), again.model_dump(mode="json")
+        if logged.get("margins") is None:
+            recomputed.pop("margins", None)  # written before schema 1.3 recorded margins
+            logged.pop("margins", None)
+        found: list[str] = reasons + diff_routes(logged, recomputed)
+        return found + margin_warnings(again, header.coefficients.alpha_clip)
+
+
+def margin_warnings(route: Route, alpha_clip: float) -> list[str]:
+    """R1 warnings for the margins of `route` (recomputed) that values within the tolerance could close.
+
+    Two similarities, each within FLOAT_TOLERANCE of its logged value, can close a gap of up to
+    twice that; a score moves with its similarity times alpha_clip.
+    """
+    margins = route.margins
+    if margins is None:
+        return []
+    similarity_limit = 2 * FLOAT_TOLERANCE
+    score_limit = 2 * FLOAT_TOLERANCE * abs(alpha_clip)
+    what = {
+        "retrieval": "which memory entries make the top K",
+        "clip_order": "the candidates' clip ranks",
+        "score_order": "the reranked order",
+    }
+    found: list[str] = []
+    for name, value, limit in (("retrieval", margins.retrieval, similarity_limit),
+                               ("clip_order", margins.clip_order, similarity_limit),
+                               ("score_order", margins.score_order, score_limit)):  # fmt: skip
+        if value is not None and value <= limit:
+            found.append(R1Warning(
+                f"margins.{name} {value:.3g} is within {limit:.3g} (R1's float tolerance on both sides): "
+                f"{what[name]} may differ where floats round otherwise"
+            ))  # fmt: skip
+    return found
 
 
 def _configuration_key(header: RunHeader) -> str:
