@@ -8,8 +8,6 @@ Control runs at CONTROL_HZ with SUBSTEPS physics steps per action. The whole epi
 from __future__ import annotations
 
 import hashlib
-import importlib
-import importlib.util
 import math
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import replace
@@ -21,6 +19,7 @@ import numpy.typing as npt
 
 from replay.sim.axes import CELL_AXES, Perturbation, perturbation, visuals_for
 from replay.sim.objects import ObjectClass
+from replay.sim.render import FrameRenderer
 from replay.sim.scene import (
     FINGER_TRAVEL,
     WORKSPACE_HIGH,
@@ -45,17 +44,6 @@ FRONT_SIZE = (240, 320)  # height, width
 _NOISE_STREAM = 5
 
 Array = npt.NDArray[Any]
-
-
-def _load_triton_first() -> None:
-    """Import triton (torch's compiler) before the first GL context, if it is installed.
-
-    Mesa's software EGL (llvmpipe) and triton each load an LLVM; measured here, importing triton
-    after a GL context exists (as loading the text encoder after a first render does) segfaults,
-    while importing it first is safe. Costs about 0.3 s once per process.
-    """
-    if importlib.util.find_spec("triton") is not None:
-        importlib.import_module("triton")
 
 
 class Observation(Mapping[str, Any]):
@@ -95,13 +83,21 @@ def _readonly(a: Array) -> Array:
 
 
 class TabletopEnv:
-    """One episode's simulator: build with (task, axis, seed), then reset() and step() with absolute targets."""
+    """One initial state's simulator: build with (task, axis, seed), then reset() and step() with absolute targets.
 
-    def __init__(self, task: SimTask, axis: str, seed: int, *, image_size: int = 128) -> None:
+    reset() may be called again for another episode from the same initial state (as paired evaluation does for each
+    method): the model is compiled and the objects settled once. `renderer` is a FrameRenderer of image_size x
+    image_size to share (one per process is enough); by default the environment makes its own, closed by close().
+    """
+
+    def __init__(self, task: SimTask, axis: str, seed: int, *, image_size: int = 128,
+                 renderer: FrameRenderer | None = None) -> None:  # fmt: skip
         if axis not in CELL_AXES:
             raise ValueError(f"unknown axis {axis!r}; valid axes: {', '.join(CELL_AXES)}")
         if not 16 <= image_size <= 640:
             raise ValueError(f"image_size must be in [16, 640], got {image_size}")
+        if renderer is not None and (renderer.height, renderer.width) != (image_size, image_size):
+            raise ValueError(f"renderer is {renderer.height}x{renderer.width}, images are {image_size}x{image_size}")
         self.task, self.axis, self.seed, self.image_size = task, axis, seed, image_size
         self.perturbation: Perturbation = perturbation(axis, seed)
         layout = sample_layout(task, layout_rng(task, seed), wide=self.perturbation.wide_layout)
@@ -118,28 +114,42 @@ class TabletopEnv:
         self._fingers = {int(m.body(n).id) for n in ("finger_l", "finger_r")}
         self._bodies = {p.instance: int(m.body(p.instance).id) for p in layout.objects}
         self._classes = {p.instance: p.spec for p in layout.objects}
-        self._renderer: Any = None
-        self._front: Any = None
+        self._geom_body = np.asarray(m.geom_bodyid, dtype=np.int64)
+        self._state_size = int(mujoco.mj_stateSize(m, STATE_SPEC))
+        self._renderer: FrameRenderer | None = renderer
+        self._owns_renderer = renderer is None
+        self._front: FrameRenderer | None = None
         self._rdata: Any = None
+        self._initial: npt.NDArray[np.float64] | None = None
         self.t = 0
         self.initial_state_sha256 = ""
 
     # --- episode ------------------------------------------------------------------------------------------------------
 
     def reset(self) -> Observation:
-        """Reset to the deterministic initial state of (task, axis, seed): objects settled, t = 0."""
+        """Reset to the deterministic initial state of (task, axis, seed): objects settled, t = 0.
+
+        The first call settles the objects and keeps the integration state; every call (the first included) then
+        starts from that state through mj_setState, which restores it bit-exactly, so all episodes of an
+        environment, and of every environment rebuilt from the same (task, axis, seed), start alike.
+        """
         m, d = self.model, self.data
+        if self._initial is None:
+            mujoco.mj_resetData(m, d)
+            x, y, z, yaw, opening = self.layout.gripper
+            half = min(max(opening / 2, 0.0), FINGER_TRAVEL)
+            for adr, v in zip(self._qadr, (x, y, z, yaw, half, half), strict=True):
+                d.qpos[adr] = v
+            d.ctrl[:] = (x, y, z, yaw, half, half)
+            mujoco.mj_forward(m, d)
+            mujoco.mj_step(m, d, SETTLE_SUBSTEPS)
+            d.time = 0.0
+            self._initial = self.state_vector()
+            self.initial_state_sha256 = hashlib.sha256(self._initial.tobytes()).hexdigest()
         mujoco.mj_resetData(m, d)
-        x, y, z, yaw, opening = self.layout.gripper
-        half = min(max(opening / 2, 0.0), FINGER_TRAVEL)
-        for adr, v in zip(self._qadr, (x, y, z, yaw, half, half), strict=True):
-            d.qpos[adr] = v
-        d.ctrl[:] = (x, y, z, yaw, half, half)
-        mujoco.mj_forward(m, d)
-        mujoco.mj_step(m, d, SETTLE_SUBSTEPS)
-        d.time = 0.0
+        mujoco.mj_setState(m, d, self._initial, STATE_SPEC)
+        mujoco.mj_forward(m, d)  # poses and contacts of the initial state (ground_truth, success); state unchanged
         self.t = 0
-        self.initial_state_sha256 = self.state_sha256()
         return self.observe()
 
     def step(self, action: Sequence[float]) -> Observation:
@@ -191,15 +201,8 @@ class TabletopEnv:
 
     def _render(self, qpos: Array, t: int) -> tuple[Array, Array]:
         if self._renderer is None:
-            _load_triton_first()
-            self._renderer = mujoco.Renderer(self.model, self.image_size, self.image_size)
-        r, rd = self._renderer, self._scene_data(qpos)
-        r.disable_depth_rendering()
-        r.update_scene(rd, "overhead")
-        image = np.array(r.render(), dtype=np.uint8)
-        r.enable_depth_rendering()
-        r.update_scene(rd, "overhead")
-        depth = np.array(r.render(), dtype=np.float32)
+            self._renderer = FrameRenderer(self.image_size, self.image_size)
+        image, depth = self._renderer.render(self.model, self._scene_data(qpos), "overhead")
         p = self.perturbation
         if p.noise_sigma > 0 or p.depth_noise_sigma > 0:
             rng = np.random.default_rng([self.seed & 0xFFFFFFFFFFFFFFFF, t, _NOISE_STREAM])
@@ -213,21 +216,18 @@ class TabletopEnv:
     def render_front(self) -> npt.NDArray[np.uint8]:
         """An RGB image of the current state from the front camera, for humans (no noise, 240x320)."""
         if self._front is None:
-            _load_triton_first()
-            self._front = mujoco.Renderer(self.model, *FRONT_SIZE)
-        self._front.update_scene(self._scene_data(self.data.qpos.copy()), "front")
-        return np.array(self._front.render(), dtype=np.uint8)
+            self._front = FrameRenderer(*FRONT_SIZE)
+        return self._front.render_rgb(self.model, self._scene_data(self.data.qpos.copy()), "front")
 
     # --- goal ---------------------------------------------------------------------------------------------------------
 
     def _contacts(self) -> set[tuple[int, int]]:
-        d, body = self.data, self.model.geom_bodyid
-        pairs = set()
-        for i in range(d.ncon):
-            a, b = int(body[d.contact[i].geom1]), int(body[d.contact[i].geom2])
-            pairs.add((a, b))
-            pairs.add((b, a))
-        return pairs
+        n = self.data.ncon
+        if n == 0:
+            return set()
+        bodies = self._geom_body[self.data.contact.geom[:n]]
+        a, b = bodies[:, 0].tolist(), bodies[:, 1].tolist()
+        return set(zip(a, b, strict=True)) | set(zip(b, a, strict=True))
 
     def _local(self, point: Array, frame: str) -> Array:
         bid = self._bodies[frame]
@@ -242,11 +242,8 @@ class TabletopEnv:
             return False
         return not any((bid, f) in contacts for f in self._fingers)
 
-    def holds(self, relation: str, obj: str, target: str) -> bool:
-        """Whether `relation` ("On" | "In") holds now between instances `obj` and `target` (at rest, released)."""
-        contacts = self._contacts()
-        if not self._at_rest_released(obj, contacts):
-            return False
+    def _placed(self, relation: str, obj: str, target: str) -> bool:
+        """The geometric part of `holds`: where `obj` is relative to `target` (cheap, so tested first)."""
         tc: ObjectClass = self._classes[target]
         oc = self._classes[obj]
         bid = self._bodies[obj]
@@ -255,16 +252,34 @@ class TabletopEnv:
         if relation == "On":
             bx, by, _ = self._local(self.data.xpos[bid], target)
             inside = math.hypot(bx, by) <= tc.half_x if tc.round else (abs(bx) <= tc.half_x and abs(by) <= tc.half_y)
-            return inside and (bid, self._bodies[target]) in contacts and lz > tc.height * 0.5
+            return inside and lz > tc.height * 0.5
         if relation == "In":
             ix, iy = tc.inner_half
             inside = math.hypot(lx, ly) <= ix if tc.round else (abs(lx) <= ix and abs(ly) <= iy)
             return inside and tc.floor - 0.005 <= lz <= tc.height
         raise ValueError(f"unknown relation {relation!r}; valid: On, In")
 
+    def _settled(self, relation: str, obj: str, target: str, contacts: set[tuple[int, int]]) -> bool:
+        """The rest of `holds`: `obj` at rest and released, and (On) touching `target`."""
+        if not self._at_rest_released(obj, contacts):
+            return False
+        return relation == "In" or (self._bodies[obj], self._bodies[target]) in contacts
+
+    def holds(self, relation: str, obj: str, target: str) -> bool:
+        """Whether `relation` ("On" | "In") holds now between instances `obj` and `target` (at rest, released)."""
+        return self._placed(relation, obj, target) and self._settled(relation, obj, target, self._contacts())
+
     def success(self) -> bool:
         """Whether every goal predicate of the task holds in the current physics state."""
-        return all(self.holds(rel, obj, target) for rel, obj, target in self.task.goal)
+        contacts: set[tuple[int, int]] | None = None  # found once, and only if some object is in place
+        for rel, obj, target in self.task.goal:
+            if not self._placed(rel, obj, target):
+                return False
+            if contacts is None:
+                contacts = self._contacts()
+            if not self._settled(rel, obj, target, contacts):
+                return False
+        return True
 
     def ground_truth(self) -> dict[str, tuple[float, float, float]]:
         """Instance -> (x, y, z_top) from the physics state. For tests and evaluation only: a policy must not use it."""
@@ -278,7 +293,7 @@ class TabletopEnv:
 
     def state_vector(self) -> npt.NDArray[np.float64]:
         """The full integration state (mj_getState, mjSTATE_INTEGRATION) as float64: time, qpos, qvel, ctrl, ..."""
-        out = np.empty(mujoco.mj_stateSize(self.model, STATE_SPEC), dtype=np.float64)
+        out = np.empty(self._state_size, dtype=np.float64)
         mujoco.mj_getState(self.model, self.data, out, STATE_SPEC)
         return out
 
@@ -297,8 +312,9 @@ class TabletopEnv:
         self.t = int(round(float(self.data.time) / CONTROL_DT))
 
     def close(self) -> None:
-        """Release the renderers; the environment must not render afterwards."""
-        for r in (self._renderer, self._front):
-            if r is not None:
-                r.close()
+        """Release the renderers this environment made (a shared one stays open); it must not render afterwards."""
+        if self._renderer is not None and self._owns_renderer:
+            self._renderer.close()
+        if self._front is not None:
+            self._front.close()
         self._renderer = self._front = None

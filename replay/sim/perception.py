@@ -84,13 +84,19 @@ def label_pixels(image: npt.NDArray[np.uint8], palette: Mapping[str, RGB],
     bright = colours[colours.max(axis=1) > 60]
     decoys = np.concatenate([bright * r for r in SIDE_SHADES]) if len(bright) else np.zeros((0, 3))
     table = np.concatenate([colours, decoys])
-    pix = image.reshape(-1, 3).astype(np.float64)
-    # Squared distances as |p|^2 - 2 p.c + |c|^2: one matrix product instead of a pixels x colours x 3 array.
-    dist = (pix * pix).sum(axis=1)[:, None] - 2.0 * (pix @ table.T) + (table * table).sum(axis=1)[None, :]
+    # Each distinct colour once (a rendered frame has a few hundred; sensor noise makes most pixels distinct).
+    flat = image.reshape(-1, 3).astype(np.int64)
+    codes, inverse = np.unique((flat[:, 0] << 16) | (flat[:, 1] << 8) | flat[:, 2], return_inverse=True)
+    rgb = np.stack([codes >> 16, (codes >> 8) & 255, codes & 255], axis=1).astype(np.float64)
+    # Squared distances channel by channel: elementwise, so a colour's labels do not depend on the other colours.
+    dist = np.zeros((len(rgb), len(table)))
+    for k in range(3):
+        diff = rgb[:, k, None] - table[None, :, k]
+        dist += diff * diff
     best = np.argmin(dist, axis=1)
     bad = (best >= len(names)) | (dist[np.arange(len(best)), best] > threshold * threshold)
     best[bad] = -1
-    return best.reshape(image.shape[:2]).astype(np.int64), names
+    return best[inverse.ravel()].reshape(image.shape[:2]).astype(np.int64), names
 
 
 def components(labels: npt.NDArray[np.int64]) -> npt.NDArray[np.int64]:

@@ -48,6 +48,7 @@ def solve(env: TabletopEnv, task: SimTask) -> int:
     return steps
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("task", ALL_TASKS, ids=lambda t: t.name[:60])
 def test_scripted_ground_truth_control_succeeds(task: SimTask) -> None:
     for seed in (0, 1):
