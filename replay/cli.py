@@ -16,6 +16,7 @@ from pathlib import Path
 from schema.cli_support import EXIT_DATA, EXIT_OK, EXIT_USAGE, EXIT_VIOLATION
 from schema.errors import TraceError, UsageError
 from schema.outputs import OutputError, check_file_output, check_folder_output, write_text
+from town_core.options import add_profile_arguments
 
 
 def _names(text: str) -> tuple[str, ...]:
@@ -34,9 +35,7 @@ def add_eval_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--episodes-per-cell", type=int, default=1, help="episodes per (suite, axis) cell (default: 1)")
     p.add_argument("--methods", default=",".join(DEFAULT_METHODS),
                    help=f"comma-separated methods (default: {','.join(DEFAULT_METHODS)})")  # fmt: skip
-    p.add_argument("--profile", default="strict", help="strict (default) or paper")
-    p.add_argument("--renderer", default="openvla-oft", help="prompt renderer (default: openvla-oft)")
-    p.add_argument("--memory", default=None, help="memory JSON file (default: the embedded LIBERO memory)")
+    add_profile_arguments(p)
     p.add_argument("--seed", type=int, default=0, help="run seed; every episode's seed derives from it (default: 0)")
     p.add_argument("--policy", default=None, metavar="MODULE:ATTR",
                    help="the frozen policy to evaluate (default: the reference policy)")  # fmt: skip
@@ -100,9 +99,8 @@ def add_import_arguments(p: argparse.ArgumentParser) -> None:
     lr.add_argument("--policy-sha256", default=None, help="its parameter SHA-256 (without --routes)")
     lr.add_argument("--method", default=None,
                     help="import only episodes whose logged method is this (and re-resolve with it)")  # fmt: skip
-    lr.add_argument("--profile", default="strict", help="profile for re-resolved routes (default: strict)")
-    lr.add_argument("--renderer", default="pi05", help="renderer for re-resolved routes (default: pi05)")
-    lr.add_argument("--memory", default=None, help="memory for re-resolved routes (default: embedded)")
+    # For re-resolved routes (without --routes); logged openpi prompts are pi05's.
+    add_profile_arguments(lr, renderer="pi05")
     lr.add_argument("--force", action="store_true", help="overwrite --out if it exists")
 
 

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import importlib.resources
-import time
 from pathlib import Path
 
 import numpy as np
@@ -249,27 +248,3 @@ def test_plot_ee_path_writes_a_png(piper: PiperModel, episode: Episode, tmp_path
     data = out.read_bytes()
     assert len(data) > 10_000 and data[:8] == b"\x89PNG\r\n\x1a\n"
 
-
-# --- cost (printed, not asserted) ---------------------------------------------------------------------------------
-
-
-@pytest.mark.slow
-def test_measure_replay_cost(piper: PiperModel, episode: Episode) -> None:
-    actions, states = episode
-    begin = time.perf_counter()
-    simulate(piper, actions, FPS)
-    simulated = time.perf_counter() - begin
-    begin = time.perf_counter()
-    forward_kinematics(piper, states)
-    kinematics = time.perf_counter() - begin
-    report = replay_logged(piper, actions, states, FPS)
-    episodes = 100
-    begin = time.perf_counter()
-    for _ in range(episodes):
-        replay_logged(piper, actions, states, FPS)
-    many = time.perf_counter() - begin
-    print(
-        f"\ncost of {STEPS} steps at {FPS:g} Hz ({round(1 / (FPS * piper.model.opt.timestep))} substeps): simulate "
-        f"{simulated * 1e3:.1f} ms, forward kinematics {kinematics * 1e3:.1f} ms, replay_logged "
-        f"{report.seconds * 1e3:.1f} ms; {episodes} episodes {many:.2f} s ({many / episodes * 1e3:.1f} ms each)"
-    )
