@@ -1,8 +1,7 @@
-"""Loading a 1,000,000-route audit into the DuckDB audit database, and querying its views.
+"""`town db build` on the same traces in one run: the records path before, the message path after.
 
-    python bench/db_load.py [--routes 1000000] [--shards 4] [--states-per-cell 238] [--steps 5] [--repeat 5]
-        [--writers 2] [--jobs 1 2] [--compare-routes 20000] [--out bench/out/db_load.json]
-        [--cache-dir bench/out/db_load] [--regenerate]
+    python bench/db_load.py [--routes 20000] [--shards 4] [--states-per-cell 30] [--steps 5] [--repeat 3]
+        [--writers 2] [--out bench/out/db_load.json] [--cache-dir bench/out/db_load] [--regenerate]
 
 Trace set: the 130 embedded LIBERO instructions are resolved once with a real `TownInterface` per
 configuration (town/strict, town/paper, reranked/paper, base), and the resolved Route records are
@@ -15,12 +14,25 @@ Episode record with a seeded outcome. The files are written by `--writers` proce
 under `--cache-dir` and reused while the parameters and the sources of `schema/` and `town_core/`
 are unchanged.
 
-Measurements, each in a fresh subprocess: `verifier.db.build` of every file into a new database
-with each `--jobs` value (wall seconds, routes/s, all rows/s, database size on disk after the
-closing checkpoint), the incremental rebuild that skips every file, `export_parquet`, the latency of
-`SELECT * FROM <view>` for each view (fresh read-only connection, median of `--repeat` runs), and
-a comparison of bulk-insert methods on the rows of `--compare-routes` routes. Prints a table and
-writes the figures as JSON; progress goes to stderr.
+`town db build` verifies every file (`verifier.scan.check_file`), then loads it. Each measurement
+runs in a fresh subprocess, and the rounds interleave them (`--repeat` rounds, medians shown):
+
+- `phases` on the route shards and, apart, on the episode traces, once per path: `check_file` on
+  every file (verification alone), then `verifier.db.build` with the verifier's reports already
+  made (`check_file` replaced by a lookup), which is the load alone. The records path is the one
+  before (`db._FROM_MESSAGES = False`, DuckDB's default settings: every row from a validated
+  record, DuckDB's appender); the message path is the one after (`read_json` of the messages).
+- `duckdb`: the ceiling, DuckDB alone: the route shards' messages written as NDJSON beforehand
+  (not timed), then the message path's own SQL (`read_json` into a temporary table, `unnest`,
+  one transaction per file, the same settings, the same tables and keys) into a new database.
+- `walk`: `schema.container.Container(path).messages()` over every file and nothing else: what
+  the load would save if the verifier's pass handed it the message bytes.
+- `build`: `verifier.db.build` as `town db build` runs it (verification and load), `--jobs 1`
+  and `--jobs 2`, then the incremental rebuild that skips every file.
+
+Then, once, on the message path's database: `export_parquet` and the latency of `SELECT * FROM
+<view>` for each view. Prints Markdown tables and writes the figures as JSON (every measurement
+with the 1-minute load average before and after it); progress goes to stderr.
 """
 
 from __future__ import annotations
@@ -32,7 +44,6 @@ import random
 import statistics
 import subprocess
 import sys
-import tempfile
 import time
 from importlib.metadata import version
 from pathlib import Path
@@ -54,9 +65,17 @@ SUITES = ("libero_spatial", "libero_object", "libero_goal", "libero_10")
 AXES = ("camera", "robot", "language", "light", "background", "noise", "layout")
 AXIS_EFFECT = {"camera": -0.2, "robot": -0.15, "language": -0.05, "light": 0.0, "background": -0.02,
                "noise": -0.1, "layout": -0.08}  # fmt: skip
+# The load paths compared: the module settings of verifier.db each one runs with.
+PATHS = {
+    "records": {"_FROM_MESSAGES": False, "_LOAD_SETTINGS": {}},
+    "messages": {},
+}
 NOTES = (
-    "seconds are perf_counter around verifier.db.build (or the query) only, in a fresh subprocess per measurement;"
-    " cpu_seconds adds the user+sys time of waited-for children (the --jobs pool workers).",
+    "seconds are perf_counter around the measured call only, in a fresh subprocess per measurement; cpu_seconds is"
+    " that process's user+sys time over the same span (DuckDB's threads included) plus that of waited-for children"
+    " (the --jobs pool workers).",
+    "routes_per_cpu_second is what a process with a core of its own would do: on 2 cores shared with other work"
+    " (load above 2), wall seconds include waiting for a core.",
     "rows counts every row added to every table (runs, routes, candidates, checks, episodes, steps, loaded_files).",
     "db_bytes is the database file (plus any WAL) after build's closing CHECKPOINT.",
     "The routes repeat 130 resolved decisions per configuration with fresh ids, so DuckDB's dictionary and FSST"
@@ -74,6 +93,7 @@ def in_subprocess(spec: dict[str, Any]) -> dict[str, Any]:
                           stdout=subprocess.PIPE, text=True, check=True)  # fmt: skip
     result: dict[str, Any] = json.loads(done.stdout.strip().splitlines()[-1])
     result["loadavg_before"] = round(load, 2)
+    result["loadavg_after"] = round(os.getloadavg()[0], 2)
     return result
 
 
@@ -84,14 +104,18 @@ def worker(spec: dict[str, Any]) -> dict[str, Any]:
         return resolve_templates(Path(spec["templates"]))
     if kind == "write":
         return write_files(Path(spec["templates"]), spec["files"])
+    if kind == "phases":
+        return measure_phases(spec["paths"], Path(spec["db"]), spec["path"])
+    if kind == "duckdb":
+        return measure_duckdb(spec["paths"], Path(spec["db"]))
+    if kind == "walk":
+        return measure_walk(spec["paths"])
     if kind == "build":
         return measure_build(spec["paths"], Path(spec["db"]), spec["jobs"])
     if kind == "views":
         return measure_views(Path(spec["db"]), spec["repeat"])
     if kind == "export":
         return measure_export(Path(spec["db"]), Path(spec["dir"]))
-    if kind == "inserts":
-        return compare_inserts(spec["path"], spec["routes"])
     raise SystemExit(f"unknown worker kind {kind!r}")
 
 
@@ -261,24 +285,115 @@ def _db_bytes(db: Path) -> int:
     return sum(p.stat().st_size for p in (db, Path(f"{db}.wal")) if p.exists())
 
 
-def measure_build(paths: list[str], db_path: Path, jobs: int) -> dict[str, Any]:
+def _fresh(db: Path) -> None:
+    for p in (db, Path(f"{db}.wal")):
+        p.unlink(missing_ok=True)
+
+
+class _Timer:
+    """Wall and CPU seconds (this process and its waited-for children) and the load average, over a span."""
+
+    def __enter__(self) -> _Timer:
+        self.load = os.getloadavg()[0]
+        self.cpu, self.wall = cpu_seconds(), time.perf_counter()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.seconds = time.perf_counter() - self.wall
+        self.cpu_seconds = cpu_seconds() - self.cpu
+        self.loadavg = [round(self.load, 2), round(os.getloadavg()[0], 2)]
+
+    def figures(self, routes: int) -> dict[str, Any]:
+        return {"seconds": self.seconds, "cpu_seconds": self.cpu_seconds, "routes": routes,
+                "routes_per_second": routes / self.seconds, "routes_per_cpu_second": routes / self.cpu_seconds,
+                "loadavg": self.loadavg}  # fmt: skip
+
+
+def measure_phases(paths: list[str], db_path: Path, path: str) -> dict[str, Any]:
+    """Verification alone, then the load alone (the reports made), on `path`'s settings of verifier.db."""
+    from verifier import db
+    from verifier.scan import check_file
+
+    for name, value in PATHS[path].items():
+        setattr(db, name, value)
+    with _Timer() as verify:
+        reports = {str(Path(p).resolve()): check_file(p) for p in paths}
+    assert all(r.exit_code == 0 for r in reports.values()), "the trace set does not verify"
+    routes = sum(r.routes for r in reports.values())
+    db.check_file = lambda p, *a, **k: reports[str(Path(p).resolve())]  # type: ignore[assignment]
+    _fresh(db_path)
+    with _Timer() as load:
+        result = db.build(paths, db_path, progress=False)
+    assert result.routes == routes and len(result.loaded) == len(paths)
+    return {"verify": verify.figures(routes), "load": {**load.figures(routes), "rows": result.rows,
+            "rows_per_second": result.rows / load.seconds, "db_bytes": _db_bytes(db_path)}}  # fmt: skip
+
+
+def measure_duckdb(paths: list[str], db_path: Path) -> dict[str, Any]:
+    """DuckDB alone: the message path's SQL over route messages written as NDJSON beforehand."""
+    import duckdb
+
+    from schema.constants import TOPIC_ROUTE
+    from schema.container import Container
     from verifier import db
 
-    for p in (db_path, Path(f"{db_path}.wal")):
-        p.unlink(missing_ok=True)
-    cpu = cpu_seconds()
-    result = db.build(paths, db_path, progress=True, jobs=jobs)
-    cpu = cpu_seconds() - cpu
+    files = []
+    for i, p in enumerate(paths):
+        target = db_path.with_name(f"{db_path.stem}-{i}.ndjson")
+        with open(target, "wb") as handle:
+            handle.write(b"\n".join(m.data for m in Container(p).messages() if m.topic == TOPIC_ROUTE))
+        files.append(str(target))
+    _fresh(db_path)
+    routes = 0
+    try:
+        with _Timer() as load:
+            con = duckdb.connect(str(db_path))
+            db._prepare(con, str(db_path))
+            with db._settings(con, db._LOAD_SETTINGS):
+                for i, f in enumerate(files):
+                    con.begin()
+                    con.execute('CREATE TEMP TABLE town_routes AS SELECT *, list_reverse("order") AS'
+                                f" town_reversed_order FROM {db._read_json(f, db.ROUTE_JSON)}")  # fmt: skip
+                    for table, source in db._FROM_ROUTES:
+                        n = con.execute(db._insert_select(table, source), (f"{i:064x}", "bench")).fetchone()
+                        routes += n[0] if table == "routes" and n else 0
+                    con.execute("DROP TABLE town_routes")
+                    con.commit()
+            con.execute("CHECKPOINT")
+            con.close()
+    finally:
+        for f in files:
+            os.unlink(f)
+    return {"load": {**load.figures(routes), "db_bytes": _db_bytes(db_path)}}
+
+
+def measure_walk(paths: list[str]) -> dict[str, Any]:
+    """The container walk alone: every message of every file, decompressed and checked, then dropped."""
+    from schema.constants import TOPIC_ROUTE
+    from schema.container import Container
+
+    routes = 0
+    with _Timer() as walk:
+        for p in paths:
+            routes += sum(m.topic == TOPIC_ROUTE for m in Container(p).messages())
+    return {"walk": walk.figures(routes)}
+
+
+def measure_build(paths: list[str], db_path: Path, jobs: int) -> dict[str, Any]:
+    """`town db build` as it runs: verification and load, then the rebuild that skips every file."""
+    from verifier import db
+
+    _fresh(db_path)
+    with _Timer() as build:
+        result = db.build(paths, db_path, progress=False, jobs=jobs)
     size = _db_bytes(db_path)
     _, counts = db.query(db_path, " UNION ALL ".join(f"SELECT '{t.name}', count(*) FROM {t.name}" for t in db.TABLES))
     started = time.perf_counter()
     again = db.build(paths, db_path, progress=False, jobs=jobs)
     rebuild = time.perf_counter() - started
-    return {"seconds": result.seconds, "cpu_seconds": cpu, "files": len(result.loaded), "routes": result.routes,
-            "rows": result.rows, "table_rows": dict(counts), "db_bytes": size,
-            "routes_per_second": result.routes / result.seconds, "rows_per_second": result.rows / result.seconds,
-            "rebuild_seconds": rebuild, "rebuild_loaded": len(again.loaded),
-            "rebuild_skipped": len(again.skipped)}  # fmt: skip
+    return {"build": {**build.figures(result.routes), "rows": result.rows, "db_bytes": size,
+                      "table_rows": dict(counts), "rebuild_seconds": rebuild, "rebuild_loaded": len(again.loaded),
+                      "rebuild_skipped": len(again.skipped)}}  # fmt: skip
 
 
 def measure_views(db_path: Path, repeat: int) -> dict[str, Any]:
@@ -308,125 +423,59 @@ def measure_export(db_path: Path, folder: Path) -> dict[str, Any]:
     return {"seconds": seconds, "bytes": {p.name: p.stat().st_size for p in written}}
 
 
-def compare_inserts(path: str, n_routes: int) -> dict[str, Any]:
-    """The same batch rows (from `n_routes` routes) inserted by each bulk method into an empty database."""
-    import csv
-
-    import duckdb
-
-    from schema.io import iter_trace
-    from schema.records import Route
-    from verifier import db
-
-    batch = db._Batch("0" * 64, "bench")
-    for record in iter_trace(path):
-        if isinstance(record, Route):
-            batch.add_route(record)
-            if len(batch.rows["routes"]) >= n_routes:
-                break
-    tables = [t for t in db._BODY_TABLES if batch.rows[t.name]]
-    n_rows = sum(len(batch.rows[t.name]) for t in tables)
-
-    def chunks(table: db.Table) -> list[list[Any]]:
-        rows = batch.rows[table.name]
-        return [rows[i:i + db.BATCH_ROWS] for i in range(0, len(rows), db.BATCH_ROWS)]
-
-    def appender(con: Any, table: db.Table, rows: list[Any]) -> None:
-        with con.appender(table.name) as a:
-            a.append_rows(rows)
-
-    def numpy_scan(con: Any, table: db.Table, rows: list[Any]) -> None:
-        saved, db._HAS_APPENDER = db._HAS_APPENDER, False
-        try:
-            db._insert(con, table, rows)
-        finally:
-            db._HAS_APPENDER = saved
-
-    def ndjson(con: Any, table: db.Table, rows: list[Any]) -> None:
-        names = [c for c, _ in table.columns]
-        with tempfile.NamedTemporaryFile("w", suffix=".ndjson", delete=False, encoding="utf-8") as f:
-            for row in rows:
-                f.write(json.dumps(dict(zip(names, row, strict=True)), ensure_ascii=False) + "\n")
-        spec = "{" + ", ".join(f"'{c}': '{k}'" for c, k in table.columns) + "}"
-        try:
-            con.execute(f"INSERT INTO {table.name} SELECT * FROM read_json('{f.name}', format='newline_delimited',"
-                        f" columns={spec})")  # fmt: skip
-        finally:
-            os.unlink(f.name)
-
-    def csv_file(con: Any, table: db.Table, rows: list[Any]) -> None:
-        # Lists travel as JSON text; NULL is the empty field (so "" cannot be told from NULL here).
-        with tempfile.NamedTemporaryFile("w", suffix=".csv", delete=False, encoding="utf-8", newline="") as f:
-            w = csv.writer(f, lineterminator="\n")
-            for row in rows:
-                w.writerow([json.dumps(v) if isinstance(v, list) else ("" if v is None else v) for v in row])
-        types = "{" + ", ".join(f"'{c}': '{'VARCHAR' if k.endswith('[]') else k}'" for c, k in table.columns) + "}"
-        select = ", ".join(f"from_json({c}, '{json.dumps([k[:-2]])}')" if k.endswith("[]") else c
-                           for c, k in table.columns)  # fmt: skip
-        options = f"header=false, auto_detect=false, delim=',', quote='\"', escape='\"', nullstr='', columns={types}"
-        try:
-            con.execute(f"INSERT INTO {table.name} SELECT {select} FROM read_csv('{f.name}', {options})")
-        finally:
-            os.unlink(f.name)
-
-    def executemany(con: Any, table: db.Table, rows: list[Any]) -> None:
-        marks = ", ".join("?" * len(table.columns))
-        con.executemany(f"INSERT INTO {table.name} VALUES ({marks})", rows)
-
-    methods = {"appender": appender, "numpy_scan": numpy_scan, "ndjson_read_json": ndjson,
-               "csv_read_csv": csv_file, "executemany": executemany}  # fmt: skip
-    out: dict[str, Any] = {"routes": len(batch.rows["routes"]), "rows": n_rows, "methods": {}}
-    for name, insert in methods.items():
-        con = duckdb.connect(":memory:")
-        db._prepare(con, ":memory:")
-        # executemany is far slower: measured on a tenth of each table's rows, reported per row.
-        share = 10 if name == "executemany" else 1
-        started = time.perf_counter()
-        con.begin()
-        for table in tables:
-            for rows in chunks(table):
-                insert(con, table, rows[: max(1, len(rows) // share)])
-        con.commit()
-        seconds = time.perf_counter() - started
-        inserted = sum(con.execute(f"SELECT count(*) FROM {t.name}").fetchone()[0] for t in tables)
-        con.close()
-        out["methods"][name] = {"seconds": seconds, "rows": inserted, "rows_per_second": inserted / seconds}
-    return out
-
-
 # ---------------------------------------------------------------------------------------------
 # Report
 # ---------------------------------------------------------------------------------------------
 
 
+def median_of(runs: list[dict[str, Any]]) -> dict[str, Any]:
+    """The median run (by wall seconds) of `runs`, with every run's seconds, CPU seconds and load."""
+    chosen = sorted(runs, key=lambda r: r["seconds"])[(len(runs) - 1) // 2]
+    return {**chosen, "runs_seconds": [r["seconds"] for r in runs],
+            "runs_cpu_seconds": [r["cpu_seconds"] for r in runs], "runs_loadavg": [r["loadavg"] for r in runs],
+            "median_routes_per_cpu_second": statistics.median(r["routes_per_cpu_second"] for r in runs)}  # fmt: skip
+
+
+def _row(name: str, m: dict[str, Any]) -> str:
+    runs = m["runs_seconds"]
+    loads = [x for pair in m["runs_loadavg"] for x in pair]
+    return (f"| {name} | {m['seconds']:.2f} ({min(runs):.2f}-{max(runs):.2f}) | {m['cpu_seconds']:.2f} |"
+            f" {m['routes_per_second']:,.0f} | {m['median_routes_per_cpu_second']:,.0f} |"
+            f" {min(loads):.1f}-{max(loads):.1f} |")  # fmt: skip
+
+
 def table(report: dict[str, Any]) -> str:
     """The figures as Markdown tables."""
     t = report["trace_set"]
-    lines = [f"trace set: {t['routes']:,} routes ({t['audit_routes']:,} in {t['route_files']} route shards,"
-             f" {t['episode_routes']:,} in {t['episode_files']} episode traces), {t['episodes']:,} episodes,"
-             f" {t['steps']:,} steps; {t['mcap_bytes'] / 1e6:,.1f} MB of MCAP", "",
-             "| build | wall s | CPU s | routes/s | rows/s | rows | database on disk |",
-             "|---|---|---|---|---|---|---|"]  # fmt: skip
-    for jobs, b in report["builds"].items():
-        lines.append(f"| `--jobs {jobs}` | {b['seconds']:.1f} | {b['cpu_seconds']:.1f} | {b['routes_per_second']:,.0f}"
-                     f" | {b['rows_per_second']:,.0f} | {b['rows']:,} | {b['db_bytes'] / 1e6:,.1f} MB"
-                     f" ({b['db_bytes'] / b['routes']:.0f} B/route) |")  # fmt: skip
-    first = next(iter(report["builds"].values()))
-    lines += ["", f"rebuild of the same files: {first['rebuild_loaded']} loaded, {first['rebuild_skipped']} skipped"
-              f" in {first['rebuild_seconds']:.2f} s (hashing only)",
-              f"rows per table: {', '.join(f'{k} {v:,}' for k, v in first['table_rows'].items())}", "",
-              f"| view (`SELECT *`) | rows | median ms of {report['repeat']} | min-max ms |",
-              "|---|---|---|---|"]  # fmt: skip
+    f = report["figures"]
+    lines = [f"trace set: {t['audit_routes']:,} routes in {t['route_files']} route shards"
+             f" ({t['route_mcap_bytes'] / 1e6:,.1f} MB of MCAP); {t['episode_routes']:,} routes, {t['episodes']:,}"
+             f" episodes and {t['steps']:,} steps in {t['episode_files']} episode traces", "",
+             f"| route shards, {t['audit_routes']:,} routes | wall s, median (min-max) of {report['repeat']} | CPU s |"
+             " routes/s | routes per CPU-s | load |", "|---|---|---|---|---|---|"]  # fmt: skip
+    names = {"verify": "verify (`check_file`)", "load_records": "load, records path (before)",
+             "load_messages": "load, message path (after)", "duckdb": "DuckDB alone: read_json + unnest, same SQL",
+             "walk": "container walk alone", "build_1": "`town db build` after (verify + load), `--jobs 1`",
+             "build_2": "`town db build` after, `--jobs 2`"}  # fmt: skip
+    for key, name in names.items():
+        if key in f["routes"]:
+            lines.append(_row(name, f["routes"][key]))
+    lines += ["", f"| episode traces, {t['episode_routes']:,} routes + steps + episodes | wall s | CPU s | routes/s |"
+              " routes per CPU-s | load |", "|---|---|---|---|---|---|"]  # fmt: skip
+    for key in ("verify", "load_records", "load_messages"):
+        lines.append(_row(names[key], f["episodes"][key]))
+    r = report["ratios"]
+    lines += ["", "ratios (medians of the same run): " + "; ".join(f"{k} {v:.2f}" for k, v in r.items())]
+    b = f["routes"]["build_1"]
+    lines += [f"database: {b['db_bytes'] / 1e6:,.1f} MB ({b['db_bytes'] / b['routes']:.0f} B/route); rebuild of the"
+              f" same files: {b['rebuild_loaded']} loaded, {b['rebuild_skipped']} skipped in"
+              f" {b['rebuild_seconds']:.2f} s (hashing only)", "",
+              f"| view (`SELECT *`) | rows | median ms of {report['repeat']} |", "|---|---|---|"]  # fmt: skip
     for view, v in report["views"].items():
-        ms = [s * 1000 for s in v["seconds"]]
-        lines.append(f"| `{view}` | {v['rows']:,} | {v['median_seconds'] * 1000:.1f} | {min(ms):.1f}-{max(ms):.1f} |")
+        lines.append(f"| `{view}` | {v['rows']:,} | {v['median_seconds'] * 1000:.1f} |")
     e = report["export"]
-    lines += ["", f"export_parquet: {e['seconds']:.1f} s, {sum(e['bytes'].values()) / 1e6:,.1f} MB in"
-              f" {len(e['bytes'])} files", ""]  # fmt: skip
-    c = report["insert_methods"]
-    lines += [f"| bulk insert of {c['rows']:,} rows ({c['routes']:,} routes) | seconds | rows/s |", "|---|---|---|"]
-    for name, m in sorted(c["methods"].items(), key=lambda kv: -kv[1]["rows_per_second"]):
-        lines.append(f"| {name} | {m['seconds']:.2f} | {m['rows_per_second']:,.0f} |")
+    lines += ["", f"export_parquet: {e['seconds']:.2f} s, {sum(e['bytes'].values()) / 1e6:,.1f} MB in"
+              f" {len(e['bytes'])} files"]  # fmt: skip
     m = report["machine"]
     lines += ["", f"machine: {m['cpu_count']} CPUs (affinity {m['cpu_affinity']}), {m['platform']}, Python"
               f" {m['python']}, duckdb {m['versions']['duckdb']}; load average at start"
@@ -436,14 +485,12 @@ def table(report: dict[str, Any]) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--routes", type=int, default=1_000_000, help="routes in the route shards")
+    p.add_argument("--routes", type=int, default=20_000, help="routes in the route shards")
     p.add_argument("--shards", type=int, default=4, help="route shard files")
-    p.add_argument("--states-per-cell", type=int, default=238, help="initial states per cell (28 cells, 3 arms)")
+    p.add_argument("--states-per-cell", type=int, default=30, help="initial states per cell (28 cells, 3 arms)")
     p.add_argument("--steps", type=int, default=5, help="steps per episode")
     p.add_argument("--writers", type=int, default=2, help="processes writing the trace set")
-    p.add_argument("--jobs", type=int, nargs="+", default=[1, 2], help="build with each of these --jobs values")
-    p.add_argument("--repeat", type=int, default=5, help="runs per view query")
-    p.add_argument("--compare-routes", type=int, default=20_000, help="routes for the insert-method comparison")
+    p.add_argument("--repeat", type=int, default=3, help="rounds of every measurement (and runs per view query)")
     p.add_argument("--out", default="bench/out/db_load.json")
     p.add_argument("--cache-dir", default="bench/out/db_load")
     p.add_argument("--regenerate", action="store_true", help="rewrite the trace set even if cached")
@@ -456,28 +503,65 @@ def main(argv: list[str] | None = None) -> int:
     machine = machine_facts(("duckdb", "numpy", "mcap", "pydantic"))
     paths, manifest = ensure_traces(args)
     files = plan(args)
+    route_paths = [str(p) for p, f in zip(paths, files, strict=True) if f["kind"] == "routes"]
+    episode_paths = [str(p) for p, f in zip(paths, files, strict=True) if f["kind"] == "episodes"]
     episode_states = 28 * args.states_per_cell
-    trace_set = {"routes": args.routes + len(EPISODE_ARMS) * episode_states, "audit_routes": args.routes,
-                 "episode_routes": len(EPISODE_ARMS) * episode_states, "route_files": args.shards,
-                 "episode_files": len(EPISODE_ARMS), "episodes": len(EPISODE_ARMS) * episode_states,
+    trace_set = {"audit_routes": args.routes, "route_files": args.shards,
+                 "route_mcap_bytes": sum(Path(p).stat().st_size for p in route_paths),
+                 "episode_routes": len(EPISODE_ARMS) * episode_states, "episode_files": len(EPISODE_ARMS),
+                 "episodes": len(EPISODE_ARMS) * episode_states,
                  "steps": len(EPISODE_ARMS) * episode_states * args.steps,
-                 "mcap_bytes": sum(p.stat().st_size for p in paths), "files": [f["name"] for f in files],
-                 "generation": manifest}  # fmt: skip
+                 "episode_mcap_bytes": sum(Path(p).stat().st_size for p in episode_paths),
+                 "files": [f["name"] for f in files], "generation": manifest}  # fmt: skip
     cache = Path(args.cache_dir)
-    builds = {}
-    for jobs in args.jobs:
-        print(f"db_load: building with --jobs {jobs}", file=sys.stderr, flush=True)
-        builds[str(jobs)] = in_subprocess({"kind": "build", "paths": [str(p) for p in paths],
-                                           "db": str(cache / f"audit-jobs{jobs}.duckdb"), "jobs": jobs})  # fmt: skip
-    db_path = cache / f"audit-jobs{args.jobs[0]}.duckdb"
-    print("db_load: timing the views, the Parquet export and the insert methods", file=sys.stderr, flush=True)
+    runs: dict[str, dict[str, list[dict[str, Any]]]] = {"routes": {}, "episodes": {}}
+
+    def record(group: str, key: str, result: dict[str, Any], part: str) -> None:
+        runs[group].setdefault(key, []).append({**result[part], "loadavg": [result["loadavg_before"],
+                                                                            result["loadavg_after"]]})  # fmt: skip
+
+    for round_ in range(args.repeat):
+        print(f"db_load: round {round_ + 1} of {args.repeat}", file=sys.stderr, flush=True)
+        for group, group_paths in (("routes", route_paths), ("episodes", episode_paths)):
+            for path in PATHS:
+                result = in_subprocess({"kind": "phases", "paths": group_paths, "path": path,
+                                        "db": str(cache / f"phases-{group}-{path}.duckdb")})  # fmt: skip
+                record(group, f"load_{path}", result, "load")
+                record(group, "verify", result, "verify")
+        record("routes", "duckdb", in_subprocess({"kind": "duckdb", "paths": route_paths,
+                                                  "db": str(cache / "duckdb-alone.duckdb")}), "load")  # fmt: skip
+        record("routes", "walk", in_subprocess({"kind": "walk", "paths": route_paths}), "walk")
+        for jobs in (1, 2):
+            result = in_subprocess({"kind": "build", "paths": route_paths, "jobs": jobs,
+                                    "db": str(cache / f"audit-jobs{jobs}.duckdb")})  # fmt: skip
+            record("routes", f"build_{jobs}", result, "build")
+    figures = {group: {key: median_of(found) for key, found in by_key.items()} for group, by_key in runs.items()}
+    fr, fe = figures["routes"], figures["episodes"]
+
+    def per_cpu(m: dict[str, Any]) -> float:
+        return float(m["median_routes_per_cpu_second"])
+
+    def per_wall(m: dict[str, Any]) -> float:
+        return float(m["routes_per_second"])
+
+    ratios = {
+        "load after/before (routes/s)": per_wall(fr["load_messages"]) / per_wall(fr["load_records"]),
+        "load after/before (per CPU-s)": per_cpu(fr["load_messages"]) / per_cpu(fr["load_records"]),
+        "load after / DuckDB alone (per CPU-s)": per_cpu(fr["load_messages"]) / per_cpu(fr["duckdb"]),
+        "episode traces load after/before (per CPU-s)": per_cpu(fe["load_messages"]) / per_cpu(fe["load_records"]),
+        "verify CPU / load-after CPU": fr["verify"]["cpu_seconds"] / fr["load_messages"]["cpu_seconds"],
+        "walk CPU / load-after CPU": fr["walk"]["cpu_seconds"] / fr["load_messages"]["cpu_seconds"],
+        "build --jobs 2 / --jobs 1 (routes/s)": per_wall(fr["build_2"]) / per_wall(fr["build_1"]),
+    }  # fmt: skip
+    db_path = cache / "audit-jobs1.duckdb"
+    print("db_load: timing the views and the Parquet export", file=sys.stderr, flush=True)
     views = in_subprocess({"kind": "views", "db": str(db_path), "repeat": args.repeat})
     views.pop("loadavg_before", None)
+    views.pop("loadavg_after", None)
     export = in_subprocess({"kind": "export", "db": str(db_path), "dir": str(cache / "parquet")})
-    inserts = in_subprocess({"kind": "inserts", "path": str(paths[0]), "routes": args.compare_routes})
-    report = {"machine": machine, "trace_set": trace_set, "builds": builds, "repeat": args.repeat, "views": views,
-              "export": export, "insert_methods": inserts, "total_seconds": time.perf_counter() - started,
-              "notes": NOTES}  # fmt: skip
+    report = {"machine": machine, "trace_set": trace_set, "repeat": args.repeat, "figures": figures, "ratios": ratios,
+              "runs": runs, "views": views, "export": export, "total_seconds": time.perf_counter() - started,
+              "loadavg_at_end": list(os.getloadavg()), "notes": NOTES}  # fmt: skip
     rendered = table(report)
     print(rendered)
     out = Path(args.out)

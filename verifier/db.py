@@ -13,12 +13,20 @@ seq), `episodes` and `steps` (keyed by file_sha256, run_id, episode_id), `verify
 Before a file is loaded, `verifier.scan.check_file` checks it (`verifier.db_verify`): a file with a
 violation is refused with `RejectedTraceError` unless `allow_invalid`, which loads it flagged
 (`runs.verified = false`, its findings in `verify_findings`). A route or episode id repeated in a
-file is loaded once. Verifying costs about as much as loading again (one more streaming pass).
+file is loaded once. Verifying is its own streaming pass and costs more than the load (1.7 times
+its CPU in bench/db_load.py): `town db build` is bound by the verifier.
 
-Loading streams each file with `schema.io.iter_trace` (so every row comes from a validated record),
-gathers rows in batches of about `BATCH_ROWS` and hands each batch to DuckDB's appender, which
-bench/db_load.py measured fastest here: ahead of a numpy column scan, NDJSON through `read_json`,
-CSV through `read_csv` and `executemany`. Parsing the records costs more than inserting them.
+A file the verifier passes (every message validated against its model, no violation) is loaded
+from its message bytes: `schema.container.Container` walks it, its route and step messages go, one
+JSON object a line, to a scratch file, and DuckDB's `read_json` reads each batch (up to
+`BATCH_BYTES` of JSON, or `batch_rows` messages) with explicit column types
+(`verifier.db_schema.ROUTE_JSON`); `unnest` gives candidates and checks. No record is built in
+Python but the header's and the episodes'. Anything that path cannot load as the validated records
+would (a value DuckDB refuses, a repeated JSON key, a message that no longer reads) rolls the file
+back and loads it again from its validated records. Files the verifier does not pass (loaded
+with `allow_invalid`, or malformed) are always loaded from validated records: `schema.io.iter_trace`
+streams them (its reader names the damage), rows are gathered in batches of about `BATCH_ROWS` and
+go through DuckDB's appender. bench/db_load.py compares the two paths.
 
 A file is loaded in one transaction: a file that breaks mid-stream leaves no row behind, and `build`
 stops with a `LoadError` naming it, with every earlier file committed. With `jobs > 1`, worker
@@ -28,6 +36,7 @@ staged file in one transaction, in the order the files were given.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import shutil
@@ -43,8 +52,11 @@ from typing import Any, TypeAlias
 
 import duckdb
 import numpy as np
+from pydantic import ValidationError
 from tqdm import tqdm
 
+from schema.constants import TOPIC_END, TOPIC_EPISODE, TOPIC_ROUTE, TOPIC_RUN, TOPIC_STEP
+from schema.container import DEFAULT_LIMITS, Container, ContainerMessage
 from schema.errors import DataError, TraceError, UsageError
 from schema.hashing import sha256_file
 from schema.io import iter_trace
@@ -58,8 +70,11 @@ from verifier.db_schema import (  # noqa: F401
     CHECKS,
     EPISODES,
     LOADED_FILES,
+    MESSAGE_COLUMNS,
+    ROUTE_JSON,
     ROUTES,
     RUNS,
+    STEP_JSON,
     STEPS,
     TABLES,
     VERIFY_FINDINGS,
@@ -67,7 +82,7 @@ from verifier.db_schema import (  # noqa: F401
     Table,
 )
 from verifier.db_verify import finding_rows, malformed_refusal, refusal, verdict
-from verifier.results import FileReport
+from verifier.results import EXIT_OK, FileReport
 from verifier.route_ids import RouteIds
 from verifier.scan import check_file
 
@@ -78,6 +93,9 @@ Row: TypeAlias = tuple[Any, ...]
 # Rows (all tables together) gathered before one bulk insert: large enough that the per-insert
 # cost vanishes, small enough that a batch stays a few tens of MB.
 BATCH_ROWS = 50_000
+# JSON bytes of the route (or step) messages of a verified file read by one read_json (a route is
+# about 4 kB): large enough that the per-batch cost vanishes, small enough to stay a few tens of MB.
+BATCH_BYTES = 32 << 20
 # DuckDB files start with an 8-byte checksum, then this magic.
 _DUCKDB_MAGIC = b"DUCK"
 # The catalog alias a staged file is attached under while it is copied.
@@ -303,10 +321,10 @@ def _verify(path: Path, allow_invalid: bool) -> FileReport:
     return report
 
 
-def _load_file(con: duckdb.DuckDBPyConnection, path: Path, sha: str, batch_rows: int, report: FileReport,
-               allow_invalid: bool, on_routes: Callable[[int], object] | None = None) -> _Counts:  # fmt: skip
-    """Insert every record of one trace inside the caller's open transaction on `con`, with the
-    verifier's `report` on it (`runs.verified`, `verify_findings`).
+def _load_records(con: duckdb.DuckDBPyConnection, path: Path, sha: str, batch_rows: int, report: FileReport,
+                  allow_invalid: bool, on_routes: Callable[[int], object] | None = None) -> _Counts:  # fmt: skip
+    """Insert every record of one trace, read and validated by `iter_trace`, inside the caller's open
+    transaction on `con`, with the verifier's `report` on it (`runs.verified`, `verify_findings`).
 
     Raises the `TraceError` of `iter_trace` at the first damage, and `LoadError` when the database
     refuses a value; the caller rolls back. A route or episode id logged a second time is not
@@ -371,22 +389,238 @@ def _load_file(con: duckdb.DuckDBPyConnection, path: Path, sha: str, batch_rows:
     refused = None if allow_invalid else malformed_refusal(report)
     if refused is not None:
         raise RejectedTraceError(str(path), *refused)
+    return _finish(con, path, sha, header, report, _Counts(routes, steps, episodes, rows, records, 0.0), dropped,
+                   started)  # fmt: skip
+
+
+def _finish(con: duckdb.DuckDBPyConnection, path: Path, sha: str, header: RunHeader, report: FileReport,
+            body: _Counts, dropped: list[tuple[str, str | None, str]], started: float) -> _Counts:  # fmt: skip
+    """Add the file's `runs`, `loaded_files` and `verify_findings` rows to its loaded `body`."""
     checked = verdict(report)
     findings = finding_rows(sha, report, dropped)
     resolved = str(path.resolve())
     seconds = time.perf_counter() - started
     try:
         con.execute(f"INSERT INTO runs VALUES ({', '.join('?' * len(RUNS.columns))})",
-                    _run_row(header, sha, resolved, (routes, steps, episodes), checked))  # fmt: skip
+                    _run_row(header, sha, resolved, (body.routes, body.steps, body.episodes), checked))  # fmt: skip
         con.execute("INSERT INTO loaded_files VALUES (?, ?, ?, ?, ?, ?)",
-                    (sha, resolved, path.stat().st_size, records, time.time_ns(), seconds))  # fmt: skip
+                    (sha, resolved, path.stat().st_size, body.records, time.time_ns(), seconds))  # fmt: skip
         if findings:
             _insert(con, VERIFY_FINDINGS, findings)
     except _INSERT_ERRORS as err:
         raise LoadError(str(path), "record 0 (run header)", f"rejected by the database: {_one_line(err)}") from err
     verified, violations, _ = checked
-    return _Counts(routes, steps, episodes, rows + 2 + len(findings), records, seconds, verified, violations,
-                   len(dropped))  # fmt: skip
+    return _Counts(body.routes, body.steps, body.episodes, body.rows + 2 + len(findings), body.records, seconds,
+                   verified, violations, len(dropped))  # fmt: skip
+
+
+# ---------------------------------------------------------------------------------------------
+# A verified file, from its message bytes
+# ---------------------------------------------------------------------------------------------
+
+
+class _NotVerbatim(Exception):
+    """The message path cannot load this file as its validated records would load."""
+
+
+# What makes the message path give the file back to the validated path (which then loads it, or
+# raises the error that names the problem).
+_VERBATIM_ERRORS = (*_INSERT_ERRORS, OSError, TraceError, ValidationError, _NotVerbatim)
+# Whether verified files are loaded from their message bytes (False: every file from validated
+# records, the way bench/db_load.py measures the path before it).
+_FROM_MESSAGES = True
+# DuckDB settings while one process loads, restored afterwards: one thread (the load is one
+# read_json of a batch after another; bench/db_load.py measured a second thread costing CPU and
+# wall time on 2 cores, quiet or shared; `--jobs` loads files in parallel instead), a checkpoint
+# every 64 MiB of write-ahead log rather than 16 (fewer, fuller row groups: less CPU, a smaller
+# file), and no progress bar of DuckDB's own on stderr. Empty: DuckDB's defaults, as before.
+_LOAD_SETTINGS: dict[str, str] = {"threads": "1", "checkpoint_threshold": "64MiB", "enable_progress_bar": "false"}
+
+
+def _read_json(path: str, columns: tuple[tuple[str, str], ...]) -> str:
+    spec = ", ".join(f"{_sql_string(name)}: {_sql_string(kind)}" for name, kind in columns)
+    return (f"read_json({_sql_string(path)}, format='newline_delimited', auto_detect=false,"
+            f" maximum_object_size={2 * DEFAULT_LIMITS.max_message_bytes}, columns={{{spec}}})")  # fmt: skip
+
+
+def _insert_select(table: str, source: str) -> str:
+    return f"INSERT INTO {table} SELECT {', '.join(MESSAGE_COLUMNS[table])} FROM {source}"
+
+
+class _JsonLines:
+    """Messages of one topic, gathered for read_json as newline-delimited JSON in a scratch file."""
+
+    def __init__(self, path: str) -> None:
+        self.path = path
+        # Each message, then a line feed (written as they are: no joined copy).
+        self.parts: list[bytes] = []
+
+    def add(self, data: bytes) -> None:
+        # A raw line feed in valid JSON can only be whitespace between tokens (one in a string is
+        # escaped): a space keeps the message on one line.
+        self.parts.append(data.replace(b"\n", b" ") if b"\n" in data else data)
+        self.parts.append(b"\n")
+
+    def __len__(self) -> int:
+        return len(self.parts) // 2
+
+    def write(self) -> str:
+        """Write the messages gathered to the file, one a line, and forget them; returns its path."""
+        with open(self.path, "wb", buffering=1 << 20) as handle:
+            handle.writelines(self.parts)
+        self.parts = []
+        return self.path
+
+
+# The source of each table a batch of route messages fills (`town_routes`, read once by read_json).
+_FROM_ROUTES = (
+    ("routes", "town_routes"),
+    ("candidates", '(SELECT route_id, seq, "order", town_reversed_order, unnest(candidates) AS c FROM town_routes)'),
+    ("checks", "(SELECT route_id, seq, unnest(checks) AS k FROM town_routes)"),
+)
+
+
+class _MessageLoad:
+    """One verified file loaded from its message bytes (`_load_messages`)."""
+
+    def __init__(self, con: duckdb.DuckDBPyConnection, sha: str, folder: str,
+                 on_routes: Callable[[int], object]) -> None:  # fmt: skip
+        self.con, self.sha, self.on_routes = con, sha, on_routes
+        self.header: RunHeader | None = None
+        self.routes = _JsonLines(os.path.join(folder, "routes.ndjson"))
+        self.steps = _JsonLines(os.path.join(folder, "steps.ndjson"))
+        self.episodes = _Batch(sha, "")
+        self.episode_ids: set[str] = set()
+        self.counts = {"routes": 0, "steps": 0, "episodes": 0, "rows": 0, "records": 0}
+        # Messages and JSON bytes gathered since the last flush.
+        self.pending = self.size = 0
+
+    def add(self, message: ContainerMessage) -> None:
+        topic, data = message.topic, message.data
+        if topic == TOPIC_ROUTE:
+            self.routes.add(data)
+        elif topic == TOPIC_STEP:
+            self.steps.add(data)
+        elif topic == TOPIC_EPISODE:
+            episode = Episode.model_validate_json(data, strict=True)
+            if episode.episode_id in self.episode_ids:
+                raise _NotVerbatim(f"episode {episode.episode_id} repeats")
+            self.episode_ids.add(episode.episode_id)
+            self.episodes.add_episode(episode)
+        elif topic == TOPIC_RUN and message.position == 0:
+            self.header = RunHeader.model_validate_json(data, strict=True)
+            self.episodes.run_id = self.header.run_id
+        elif topic != TOPIC_END or self.header is None:
+            raise _NotVerbatim(f"record {message.position} on {topic}")
+        if self.header is None:
+            raise _NotVerbatim("no run header first")
+        self.pending += 1
+        self.size += len(data)
+
+    def flush(self) -> None:
+        """Insert the messages gathered."""
+        con, counts, routes, steps = self.con, self.counts, self.routes, self.steps
+        assert self.header is not None
+        key = (self.sha, self.header.run_id)
+        if routes.parts:
+            n = len(routes)
+            con.execute('CREATE TEMP TABLE town_routes AS SELECT *, list_reverse("order") AS town_reversed_order'
+                        f" FROM {_read_json(routes.write(), ROUTE_JSON)}")  # fmt: skip
+            try:
+                for table, source in _FROM_ROUTES:
+                    counts["rows"] += _inserted(con.execute(_insert_select(table, source), key))
+            finally:
+                con.execute("DROP TABLE IF EXISTS town_routes")
+            counts["routes"] += n
+            self.on_routes(n)
+        if steps.parts:
+            n = len(steps)
+            source = _read_json(steps.write(), STEP_JSON)
+            counts["rows"] += _inserted(con.execute(_insert_select("steps", source), key))
+            counts["steps"] += n
+        rows = self.episodes.rows["episodes"]
+        if rows:
+            _insert(con, EPISODES, rows)
+            counts["rows"] += len(rows)
+            counts["episodes"] += len(rows)
+            rows.clear()
+            self.episodes.size = 0
+        counts["records"] += self.pending
+        self.pending = self.size = 0
+
+
+def _load_messages(con: duckdb.DuckDBPyConnection, path: Path, sha: str, batch_rows: int, report: FileReport,
+                   scratch: str, on_routes: Callable[[int], object]) -> _Counts:  # fmt: skip
+    """Insert one verified trace from its message bytes inside the caller's open transaction on `con`.
+
+    Raises one of `_VERBATIM_ERRORS` for anything it cannot load as the validated records would;
+    the caller rolls back and loads the file with `_load_records`.
+    """
+    started = time.perf_counter()
+    with tempfile.TemporaryDirectory(prefix="town-db-load-", dir=scratch) as folder:
+        load = _MessageLoad(con, sha, folder, on_routes)
+        for message in Container(path).messages():
+            load.add(message)
+            if load.pending >= batch_rows or load.size >= BATCH_BYTES:
+                load.flush()
+        if load.header is not None:
+            load.flush()
+    if load.header is None:
+        raise _NotVerbatim("no run header")
+    c = load.counts
+    body = _Counts(c["routes"], c["steps"], c["episodes"], c["rows"], c["records"], 0.0)
+    return _finish(con, path, sha, load.header, report, body, [], started)
+
+
+def _inserted(cursor: duckdb.DuckDBPyConnection) -> int:
+    """The row count an INSERT reports."""
+    found = cursor.fetchone()
+    return int(found[0]) if found else 0
+
+
+def _rollback(con: duckdb.DuckDBPyConnection) -> None:
+    with contextlib.suppress(duckdb.TransactionException):  # a failed COMMIT has ended it already
+        con.rollback()
+
+
+def _load_file(con: duckdb.DuckDBPyConnection, path: Path, sha: str, batch_rows: int, report: FileReport,
+               allow_invalid: bool, scratch: str | None,
+               on_routes: Callable[[int], object] | None = None) -> _Counts:  # fmt: skip
+    """Load one trace, with the verifier's `report` on it, in one transaction of its own on `con`.
+
+    A verified file is loaded from its message bytes; should that fail, or for any other file,
+    from its validated records (`_load_records`, whose errors this raises). Nothing of the file
+    stays in the database when this raises.
+    """
+    if _FROM_MESSAGES and report.exit_code == EXIT_OK:
+        shown = 0
+
+        def progress(n: int) -> None:
+            nonlocal shown
+            shown += n
+            if on_routes is not None:
+                on_routes(n)
+
+        con.begin()
+        try:
+            counts = _load_messages(con, path, sha, batch_rows, report, scratch or tempfile.gettempdir(), progress)
+            con.commit()
+            return counts
+        except _VERBATIM_ERRORS:
+            _rollback(con)
+            if on_routes is not None and shown:
+                on_routes(-shown)
+        except BaseException:
+            _rollback(con)
+            raise
+    con.begin()
+    try:
+        counts = _load_records(con, path, sha, batch_rows, report, allow_invalid, on_routes)
+        con.commit()
+    except BaseException:
+        _rollback(con)
+        raise
+    return counts
 
 
 # ---------------------------------------------------------------------------------------------
@@ -482,19 +716,13 @@ def _load_error(err: TraceError | LoadError | OSError, path: str, committed: tup
 
 def _load_direct(con: duckdb.DuckDBPyConnection, path: Path, sha: str, batch_rows: int,
                  on_routes: Callable[[int], object], committed: tuple[LoadedFile, ...],
-                 allow_invalid: bool) -> LoadedFile:  # fmt: skip
+                 allow_invalid: bool, scratch: str | None) -> LoadedFile:  # fmt: skip
     """Verify one file, then load it in its own transaction on `con`."""
-    con.begin()
     try:
         report = _verify(path, allow_invalid)
-        counts = _load_file(con, path, sha, batch_rows, report, allow_invalid, on_routes)
-        con.commit()
+        counts = _load_file(con, path, sha, batch_rows, report, allow_invalid, scratch, on_routes)
     except (TraceError, LoadError, OSError) as err:
-        con.rollback()
         raise _load_error(err, str(path), committed) from err
-    except BaseException:
-        con.rollback()
-        raise
     return counts.loaded(str(path), sha)
 
 
@@ -514,12 +742,11 @@ def _stage(job: _StageJob) -> _Counts:
     """
     report = _verify(Path(job.path), job.allow_invalid)
     con = duckdb.connect(job.stage, config={"threads": 1})
+    con.execute("SET enable_progress_bar = false")
     try:
         _prepare(con, job.stage, views=False, enforce=False)
-        con.begin()
-        counts = _load_file(con, Path(job.path), job.sha, job.batch_rows, report, job.allow_invalid)
-        con.commit()
-        return counts
+        return _load_file(con, Path(job.path), job.sha, job.batch_rows, report, job.allow_invalid,
+                          os.path.dirname(job.stage))  # fmt: skip
     finally:
         con.close()
 
@@ -568,7 +795,10 @@ def _load_parallel(con: duckdb.DuckDBPyConnection, todo: list[tuple[Path, str]],
 
 
 def _build_into(con: duckdb.DuckDBPyConnection, where: str, paths: Source, *, progress: bool, jobs: int,
-                batch_rows: int, stage_dir: str | None, allow_invalid: bool = False) -> BuildResult:  # fmt: skip
+                batch_rows: int, stage_dir: str | None, allow_invalid: bool = False,
+                scratch: str | None = None) -> BuildResult:  # fmt: skip
+    """Load `paths` into `con`; the message path's scratch files go to `scratch` (None: the system's
+    temporary folder), the parallel workers' staging databases to `stage_dir`."""
     from schema.paths import trace_files
 
     if jobs < 1:
@@ -589,11 +819,27 @@ def _build_into(con: duckdb.DuckDBPyConnection, where: str, paths: Source, *, pr
     loaded: list[LoadedFile] = []
     with tqdm(desc="loading traces", unit=" routes", disable=None if progress else True, file=sys.stderr) as bar:
         if jobs == 1 or len(todo) < 2:
-            for path, sha in todo:
-                loaded.append(_load_direct(con, path, sha, batch_rows, bar.update, tuple(loaded), allow_invalid))
+            with _settings(con, _LOAD_SETTINGS):
+                for path, sha in todo:
+                    loaded.append(_load_direct(con, path, sha, batch_rows, bar.update, tuple(loaded), allow_invalid,
+                                               scratch))  # fmt: skip
         else:
             _load_parallel(con, todo, jobs, batch_rows, bar, loaded, stage_dir, allow_invalid)
     return BuildResult(where, tuple(loaded), tuple(skipped), time.perf_counter() - started)
+
+
+@contextmanager
+def _settings(con: duckdb.DuckDBPyConnection, settings: dict[str, str]) -> Iterator[None]:
+    """`settings` on `con` for the duration of the block, then the values they replaced."""
+    before = {name: con.execute("SELECT current_setting(?)", [name]).fetchone() for name in settings}
+    for name, value in settings.items():
+        con.execute(f"SET {name} = {_sql_string(value)}")
+    try:
+        yield
+    finally:
+        for name, found in before.items():
+            if found is not None:
+                con.execute(f"SET {name} = {_sql_string(str(found[0]))}")
 
 
 def _as_list(source: Source) -> list[StrPath]:
@@ -656,8 +902,10 @@ def _build_staged(path: Path, where: str, paths: Source, *, progress: bool, jobs
     con = _connect(str(path))
     try:
         try:
+            # Scratch files go to the staged database's private folder, removed with it whatever happens.
             result = _build_into(con, where, paths, progress=progress, jobs=jobs, batch_rows=batch_rows,
-                                 stage_dir=str(Path(where).resolve().parent), allow_invalid=allow_invalid)  # fmt: skip
+                                 stage_dir=str(Path(where).resolve().parent), allow_invalid=allow_invalid,
+                                 scratch=str(path.parent))  # fmt: skip
         except LoadError:
             con.execute("CHECKPOINT")  # the files before the bad one are committed and kept
             raise

@@ -89,6 +89,71 @@ TABLES = (RUNS, ROUTES, CANDIDATES, CHECKS, EPISODES, STEPS, VERIFY_FINDINGS, LO
 # Tables whose rows come from a file's records, in the order a staged file is copied.
 _BODY_TABLES = (ROUTES, CANDIDATES, CHECKS, EPISODES, STEPS)
 
+# ---------------------------------------------------------------------------------------------
+# Verified files, loaded from their message bytes
+# ---------------------------------------------------------------------------------------------
+# A file `town verify` passes is loaded without building its records again: its route and step
+# messages, one JSON object a line, are read by DuckDB's `read_json` with these types (the fields
+# the tables keep, each typed as its column), then mapped to the tables by the expressions below
+# (over read_json's columns; `?` is the file's SHA-256, then its run id). A field whose model gives
+# it a default other than null (`seq`, `timings.*`, `task.issues`, `proprio`) is coalesced to that
+# default, so that a message that leaves it out loads as its validated record does. Episodes, few
+# and with free-form maps stored as canonical JSON text, are loaded from their validated records.
+
+_SIG = "STRUCT(obj VARCHAR, rel VARCHAR, tgt VARCHAR)"
+ROUTE_JSON = (
+    ("seq", "BIGINT"), ("route_id", "VARCHAR"), ("input_id", "VARCHAR"), ("label", "VARCHAR"),
+    ("instruction", "VARCHAR"), ("base_prompt", "VARCHAR"), ("base_prompt_sha256", "VARCHAR"), ("method", "VARCHAR"),
+    ("admitted", "BOOLEAN"),
+    ("task", "STRUCT(obj VARCHAR, rel VARCHAR, tgt VARCHAR, template VARCHAR, issues VARCHAR[])"),
+    ("task_signature", _SIG),
+    ("candidates", "STRUCT(entry_id VARCHAR, clip_rank INTEGER, similarity DOUBLE,"
+                   " context STRUCT(object VARCHAR, relation VARCHAR, target VARCHAR), y_obj VARCHAR, y_tgt VARCHAR,"
+                   " m_obj DOUBLE, m_tgt DOUBLE, m_ctx DOUBLE, r_obj TINYINT, r_tgt TINYINT, score DOUBLE)[]"),
+    ("order", "VARCHAR[]"),
+    ("checks", "STRUCT(rank INTEGER, entry_id VARCHAR, eligible BOOLEAN, reasons VARCHAR[])[]"),
+    ("state", "VARCHAR"), ("authorized_rank", "INTEGER"), ("authorized_entry_id", "VARCHAR"),
+    ("capsule", "STRUCT(text VARCHAR, fields_from VARCHAR)"), ("appended_text", "VARCHAR"),
+    ("resolved_instruction", "VARCHAR"), ("resolved_instruction_sha256", "VARCHAR"), ("resolved_prompt", "VARCHAR"),
+    ("resolved_prompt_sha256", "VARCHAR"), ("signature_preserved", "BOOLEAN"), ("resolved_signature", _SIG),
+    ("budget", "STRUCT(retrievals INTEGER, scores INTEGER, checks INTEGER, renders INTEGER, resolutions INTEGER)"),
+    ("timings", "STRUCT(parse_ns BIGINT, encode_ns BIGINT, retrieve_ns BIGINT, score_ns BIGINT, check_ns BIGINT,"
+                " render_ns BIGINT)"),
+)  # fmt: skip
+STEP_JSON = (
+    ("seq", "BIGINT"), ("episode_id", "VARCHAR"), ("route_id", "VARCHAR"), ("t", "BIGINT"),
+    ("prompt_sha256", "VARCHAR"), ("action", "DOUBLE[]"), ("state_sha256", "VARCHAR"), ("proprio", "DOUBLE[]"),
+    ("generator", "VARCHAR"), ("generator_sha256", "VARCHAR"),
+)  # fmt: skip
+
+_ROUTE_KEY_SQL = ("?", "?", "route_id", "coalesce(seq, 0)")
+# Each body table's columns from one read_json row (routes, steps), or one unnested candidate `c`
+# or check `k` of it. order_rank is the last position of the entry id in `order`, as a dict built
+# from the order keeps it (`town_reversed_order` is `list_reverse("order")`, computed once a route).
+MESSAGE_COLUMNS: dict[str, tuple[str, ...]] = {
+    "routes": (
+        *_ROUTE_KEY_SQL, "input_id", "label", "method", "instruction", "base_prompt", "base_prompt_sha256",
+        "resolved_instruction", "resolved_instruction_sha256", "resolved_prompt", "resolved_prompt_sha256", "state",
+        "admitted", "authorized_rank", "authorized_entry_id", "appended_text", "capsule.text", "capsule.fields_from",
+        "task_signature.obj", "task_signature.rel", "task_signature.tgt", "task.template",
+        "coalesce(task.issues, []::VARCHAR[])", "resolved_signature.obj", "resolved_signature.rel",
+        "resolved_signature.tgt", "signature_preserved", "len(candidates)", "budget.retrievals", "budget.scores",
+        "budget.checks", "budget.renders", "budget.resolutions", "coalesce(timings.parse_ns, 0)",
+        "coalesce(timings.encode_ns, 0)", "coalesce(timings.retrieve_ns, 0)", "coalesce(timings.score_ns, 0)",
+        "coalesce(timings.check_ns, 0)", "coalesce(timings.render_ns, 0)",
+    ),
+    "candidates": (
+        *_ROUTE_KEY_SQL, "c.clip_rank", "len(\"order\") + 1 - list_position(town_reversed_order, c.entry_id)",
+        "c.entry_id", "c.similarity", "c.context.object", "c.context.relation", "c.context.target", "c.y_obj",
+        "c.y_tgt", "c.m_obj", "c.m_tgt", "c.m_ctx", "c.r_obj", "c.r_tgt", "c.score",
+    ),
+    "checks": (*_ROUTE_KEY_SQL, "k.rank", "k.entry_id", "k.eligible", "k.reasons"),
+    "steps": (
+        "?", "?", "episode_id", "t", "coalesce(seq, 0)", "route_id", "prompt_sha256", "state_sha256", "generator",
+        "generator_sha256", "action", "coalesce(proprio, []::DOUBLE[])",
+    ),
+}  # fmt: skip
+
 # Exact-Base restorations compare the logged hashes (the verifier's I1 also recomputes P(l)). Every
 # view says how much of it comes from files that failed verification (loaded with --allow-invalid):
 # filter on runs.verified, or read `unverified_traces`.
