@@ -29,15 +29,14 @@ from typing import Any
 
 import numpy as np
 
-REPO = Path(__file__).resolve().parent.parent
-LIBERO_PLUS = REPO.parent / "shared" / "data" / "libero"
-
 
 def distinct_instructions(limit: int) -> list[str]:
-    """Up to `limit` distinct instructions: LIBERO-Plus rewrites if the folder is there, else the embedded tasks."""
+    """Up to `limit` distinct instructions: the LIBERO-Plus rewrites in the folder `TOWN_LIBERO_DIR` names
+    (read in place, never copied), else the embedded LIBERO tasks."""
     texts: list[str] = []
-    folder = Path(os.environ.get("TOWN_LIBERO_DIR", LIBERO_PLUS))
-    for path in sorted(folder.glob("libero_*.jsonl")) if folder.is_dir() else []:
+    named = os.environ.get("TOWN_LIBERO_DIR")
+    folder = Path(named) if named else None
+    for path in sorted(folder.glob("libero_*.jsonl")) if folder is not None and folder.is_dir() else []:
         for line in path.read_text(encoding="utf-8").splitlines():
             texts.append(json.loads(line)["instruction"])
     if not texts:

@@ -16,7 +16,7 @@ from replay.policy.grammar import Plan, find_mentions, parse_command
 from replay.sim.instructions import normalize
 from replay.sim.language import PHRASE_TABLES, REWRITER_VERSION, rewrite, rewriter_fingerprint
 
-# The LIBERO task folder (../shared/data/libero beside the project); the check skips without it.
+# The LIBERO task folder, named by TOWN_LIBERO_DIR (never a path outside the repository); the check skips without it.
 LIBERO_PLUS = Path(os.environ.get("TOWN_LIBERO_DIR", "/nonexistent"))
 SEEDS = range(20)
 GROCERIES = ("alphabet soup", "cream cheese", "tomato sauce", "butter", "ketchup", "milk", "orange juice",
