@@ -112,3 +112,16 @@ def test_honest_scores_under_any_coefficients_pass_c2(town: Callable[..., TownIn
         route = interface.resolve(text).route
         assert BY_ID["C2"].check is not None
         assert BY_ID["C2"].check(route, interface.header) == []
+
+
+def test_the_relation_alias_map_is_restated_exactly() -> None:
+    from town_core.text import RELATION_ALIASES
+
+    assert spec.RELATION_ALIASES == RELATION_ALIASES
+
+
+@MANY
+@given(obj=PHRASES, rel=st.one_of(st.sampled_from(RELATIONS), PHRASES), tgt=PHRASES)
+def test_context_signature_agrees_with_parse_context(obj: str, rel: str, tgt: str) -> None:
+    parsed = parse_context(ContextFields(object=obj, relation=rel, target=tgt))
+    assert spec.context_signature(obj, rel, tgt) == (parsed.obj, parsed.rel, parsed.tgt)
