@@ -20,7 +20,7 @@ runs in a fresh subprocess, and the rounds interleave them (`--repeat` rounds, m
 - `phases` on the route shards and, apart, on the episode traces, once per path: `check_file` on
   every file (verification alone), then `verifier.db.build` with the verifier's reports already
   made (`check_file` replaced by a lookup), which is the load alone. The records path is the one
-  before (`db._FROM_MESSAGES = False`, DuckDB's default settings: every row from a validated
+  before (`db_load.FROM_MESSAGES = False`, DuckDB's default settings: every row from a validated
   record, DuckDB's appender); the message path is the one after (`read_json` of the messages).
 - `duckdb`: the ceiling, DuckDB alone: the route shards' messages written as NDJSON beforehand
   (not timed), then the message path's own SQL (`read_json` into a temporary table, `unnest`,
@@ -67,7 +67,7 @@ AXIS_EFFECT = {"camera": -0.2, "robot": -0.15, "language": -0.05, "light": 0.0, 
                "noise": -0.1, "layout": -0.08}  # fmt: skip
 # The load paths compared: the module settings of verifier.db each one runs with.
 PATHS = {
-    "records": {"_FROM_MESSAGES": False, "_LOAD_SETTINGS": {}},
+    "records": {"FROM_MESSAGES": False, "LOAD_SETTINGS": {}},
     "messages": {},
 }
 NOTES = (
@@ -311,11 +311,13 @@ class _Timer:
 
 def measure_phases(paths: list[str], db_path: Path, path: str) -> dict[str, Any]:
     """Verification alone, then the load alone (the reports made), on `path`'s settings of verifier.db."""
-    from verifier import db
+    from verifier import db, db_load
     from verifier.scan import check_file
 
     for name, value in PATHS[path].items():
-        setattr(db, name, value)
+        # verifier.db imports LOAD_SETTINGS by name; the loader reads FROM_MESSAGES: set both modules.
+        for module in (db, db_load):
+            setattr(module, name, value)
     with _Timer() as verify:
         reports = {str(Path(p).resolve()): check_file(p) for p in paths}
     assert all(r.exit_code == 0 for r in reports.values()), "the trace set does not verify"
@@ -335,7 +337,7 @@ def measure_duckdb(paths: list[str], db_path: Path) -> dict[str, Any]:
 
     from schema.constants import TOPIC_ROUTE
     from schema.container import Container
-    from verifier import db
+    from verifier import db, db_load
 
     files = []
     for i, p in enumerate(paths):
@@ -349,13 +351,13 @@ def measure_duckdb(paths: list[str], db_path: Path) -> dict[str, Any]:
         with _Timer() as load:
             con = duckdb.connect(str(db_path))
             db._prepare(con, str(db_path))
-            with db._settings(con, db._LOAD_SETTINGS):
+            with db._settings(con, db_load.LOAD_SETTINGS):
                 for i, f in enumerate(files):
                     con.begin()
                     con.execute('CREATE TEMP TABLE town_routes AS SELECT *, list_reverse("order") AS'
-                                f" town_reversed_order FROM {db._read_json(f, db.ROUTE_JSON)}")  # fmt: skip
-                    for table, source in db._FROM_ROUTES:
-                        n = con.execute(db._insert_select(table, source), (f"{i:064x}", "bench")).fetchone()
+                                f" town_reversed_order FROM {db_load._read_json(f, db.ROUTE_JSON)}")  # fmt: skip
+                    for table, source in db_load._FROM_ROUTES:
+                        n = con.execute(db_load._insert_select(table, source), (f"{i:064x}", "bench")).fetchone()
                         routes += n[0] if table == "routes" and n else 0
                     con.execute("DROP TABLE town_routes")
                     con.commit()

@@ -1,5 +1,5 @@
 """The audit database's message path: a verified trace loaded from its message bytes through DuckDB's
-`read_json` holds exactly the rows its validated records give (`verifier.db._load_records`).
+`read_json` holds exactly the rows its validated records give (`verifier.db_load._load_records`).
 
 Every honest trace, and traces whose messages are written the way a hand-made or foreign writer
 might (defaults left out, pretty-printed JSON over several lines, a repeated key, unicode and
@@ -26,7 +26,7 @@ from schema.io import TraceWriter
 from tests.verifier.conftest import Traces
 from tests.verifier.tamper import Message, read_messages, write_messages
 from town_core.interface import TownInterface
-from verifier import db
+from verifier import db, db_load
 from verifier.scan import check_file
 
 Dump = dict[str, list[str]]
@@ -48,13 +48,13 @@ class Paths:
 
     def __init__(self, monkeypatch: pytest.MonkeyPatch) -> None:
         self.records: list[Path] = []
-        original = db._load_records
+        original = db_load._load_records
 
         def spy(con: duckdb.DuckDBPyConnection, path: Path, *args: Any, **kwargs: Any) -> Any:
             self.records.append(Path(path))
             return original(con, path, *args, **kwargs)
 
-        monkeypatch.setattr(db, "_load_records", spy)
+        monkeypatch.setattr(db_load, "_load_records", spy)
 
 
 def both_ways(sources: list[Path], folder: Path, monkeypatch: pytest.MonkeyPatch, **build: Any) -> tuple[Dump, Dump]:
@@ -62,7 +62,7 @@ def both_ways(sources: list[Path], folder: Path, monkeypatch: pytest.MonkeyPatch
     fast, slow = folder / "messages.duckdb", folder / "records.duckdb"
     db.build(sources, fast, progress=False, **build)
     with monkeypatch.context() as m:
-        m.setattr(db, "_FROM_MESSAGES", False)
+        m.setattr(db_load, "FROM_MESSAGES", False)
         db.build(sources, slow, progress=False, **build)
     return dump(fast), dump(slow)
 
@@ -203,7 +203,7 @@ def test_a_value_beyond_bigint_fails_as_before(traces: Traces, tmp_path: Path, m
     odd = verified(rewritten(traces.task_prior, tmp_path / "huge.mcap", huge))
     errors = []
     for from_messages in (True, False):
-        monkeypatch.setattr(db, "_FROM_MESSAGES", from_messages)
+        monkeypatch.setattr(db_load, "FROM_MESSAGES", from_messages)
         out = tmp_path / f"{from_messages}.duckdb"
         with pytest.raises(db.LoadError) as caught:
             db.build([traces.strict, odd], out, progress=False)
@@ -217,15 +217,15 @@ def test_a_failure_halfway_leaves_nothing_of_the_first_attempt(traces: Traces, t
     honest = tmp_path / "honest.duckdb"
     db.build([traces.episode], honest, progress=False)
     flushes = []
-    original = db._MessageLoad.flush
+    original = db_load._MessageLoad.flush
 
-    def second_flush_fails(self: db._MessageLoad) -> None:
+    def second_flush_fails(self: db_load._MessageLoad) -> None:
         original(self)  # rows of the first batches are in the file's transaction by now
         flushes.append(1)
         if len(flushes) == 2:
             raise duckdb.InvalidInputException("injected")
 
-    monkeypatch.setattr(db._MessageLoad, "flush", second_flush_fails)
+    monkeypatch.setattr(db_load._MessageLoad, "flush", second_flush_fails)
     monkeypatch.setattr(db, "BATCH_ROWS", 5)  # what `connect` batches by
     monkeypatch.setattr(tempfile, "tempdir", str(tmp_path / "scratch"))
     (tmp_path / "scratch").mkdir()
@@ -240,7 +240,7 @@ def test_a_failure_halfway_leaves_nothing_of_the_first_attempt(traces: Traces, t
 
 def test_a_file_that_fails_both_ways_leaves_nothing(traces: Traces, tmp_path: Path,
                                                     monkeypatch: pytest.MonkeyPatch) -> None:  # fmt: skip
-    messages, records = db._load_messages, db._load_records
+    messages, records = db_load._load_messages, db_load._load_records
 
     def messages_then_fail(con: duckdb.DuckDBPyConnection, path: Path, *args: Any) -> Any:
         counts = messages(con, path, *args)  # every row of the file is in its transaction by now
@@ -253,8 +253,8 @@ def test_a_file_that_fails_both_ways_leaves_nothing(traces: Traces, tmp_path: Pa
             raise db.LoadError(str(path), "record 3", "injected")
         return records(con, path, *args)
 
-    monkeypatch.setattr(db, "_load_messages", messages_then_fail)
-    monkeypatch.setattr(db, "_load_records", records_fail)
+    monkeypatch.setattr(db_load, "_load_messages", messages_then_fail)
+    monkeypatch.setattr(db_load, "_load_records", records_fail)
     out = tmp_path / "a.duckdb"
     with pytest.raises(db.LoadError, match="record 3: injected") as caught:
         db.build([traces.task_prior, traces.episode], out, progress=False)
@@ -266,7 +266,7 @@ def test_a_file_that_fails_both_ways_leaves_nothing(traces: Traces, tmp_path: Pa
 
 
 def test_the_load_settings_do_not_outlive_the_load(traces: Traces) -> None:
-    names = list(db._LOAD_SETTINGS)
+    names = list(db_load.LOAD_SETTINGS)
     query = "SELECT " + ", ".join(f"current_setting('{n}')" for n in names)
     fresh = duckdb.connect()
     try:
