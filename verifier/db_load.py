@@ -26,23 +26,14 @@ from schema.container import DEFAULT_LIMITS, Container, ContainerMessage
 from schema.errors import TraceError
 from schema.io import iter_trace
 from schema.records import Episode, Route, RunHeader, Step
-
-# The layout is part of this module's API (db.TABLES, db.VIEWS, db.ROUTES, ...).
-from verifier.db_schema import (  # noqa: F401
+from verifier.db_schema import (
     _BODY_TABLES,
-    CANDIDATES,
-    CHECKS,
     EPISODES,
-    LOADED_FILES,
     MESSAGE_COLUMNS,
     ROUTE_JSON,
-    ROUTES,
     RUNS,
     STEP_JSON,
-    STEPS,
-    TABLES,
     VERIFY_FINDINGS,
-    VIEWS,
     Table,
 )
 from verifier.db_types import BATCH_BYTES, LoadedFile, LoadError, RejectedTraceError, Row, one_line, sql_string

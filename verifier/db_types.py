@@ -9,25 +9,6 @@ from typing import Any, TypeAlias
 
 from schema.errors import DataError, UsageError
 
-# The layout is part of this module's API (db.TABLES, db.VIEWS, db.ROUTES, ...).
-from verifier.db_schema import (  # noqa: F401
-    _BODY_TABLES,
-    CANDIDATES,
-    CHECKS,
-    EPISODES,
-    LOADED_FILES,
-    MESSAGE_COLUMNS,
-    ROUTE_JSON,
-    ROUTES,
-    RUNS,
-    STEP_JSON,
-    STEPS,
-    TABLES,
-    VERIFY_FINDINGS,
-    VIEWS,
-    Table,
-)
-
 StrPath: TypeAlias = str | os.PathLike[str]
 Source: TypeAlias = StrPath | Sequence[StrPath]
 Row: TypeAlias = tuple[Any, ...]
