@@ -35,26 +35,12 @@ SUITES = ("spatial", "object", "goal", "long")
 # The comparison every panel row is paired against.
 BASELINE = "base"
 
-# `sr_by_cell` and `paired_outcomes` of one policy (runs.policy_id): with a panel of policies in one
-# audit, success and pairs are counted within each policy, never across two.
-CELLS_BY_POLICY = """
-SELECT u.method, u.profile, e.suite, e.axis, e.cell, count(*) AS episodes, count(e.success) AS judged,
-  count(*) FILTER (WHERE e.success) AS successes
-FROM episodes e JOIN runs u USING (file_sha256)
-WHERE u.policy_id = ?
-GROUP BY u.method, u.profile, e.suite, e.axis, e.cell
-ORDER BY u.method, u.profile, e.suite, e.axis, e.cell"""
-PAIRS_BY_POLICY = """
-WITH arm AS (
-  SELECT e.*, u.method, u.profile FROM episodes e JOIN runs u USING (file_sha256)
-  WHERE e.initial_state_sha256 IS NOT NULL AND u.policy_id = ? AND e.success IS NOT NULL)
-SELECT a.method AS method_a, a.profile AS profile_a, b.method AS method_b, b.profile AS profile_b,
-  a.suite, a.task, a.axis, a.cell, a.success AS success_a, b.success AS success_b
-FROM arm a JOIN arm b ON a.initial_state_sha256 = b.initial_state_sha256
-  AND a.suite IS NOT DISTINCT FROM b.suite AND a.task IS NOT DISTINCT FROM b.task
-  AND a.axis IS NOT DISTINCT FROM b.axis AND a.cell IS NOT DISTINCT FROM b.cell
-  AND (a.method < b.method OR (a.method = b.method AND a.profile < b.profile))
-ORDER BY ALL"""
+# `sr_by_cell` and `paired_outcomes` of one policy: with a panel of policies in one audit, success
+# and pairs are counted within each policy (both views carry `policy_id`), never across two.
+CELLS_BY_POLICY = "SELECT * FROM sr_by_cell WHERE policy_id = ?"
+PAIRS_BY_POLICY = (
+    "SELECT * FROM paired_outcomes WHERE policy_id = ? AND success_a IS NOT NULL AND success_b IS NOT NULL"
+)
 
 
 @dataclass(frozen=True)

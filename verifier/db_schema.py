@@ -178,19 +178,21 @@ ORDER BY r.method, u.profile, r.state""",
 SELECT u.method, u.profile, e.suite, e.axis, e.cell, count(*) AS episodes, count(e.success) AS judged,
   count(*) FILTER (WHERE e.success) AS successes,
   count(*) FILTER (WHERE e.success) / nullif(count(e.success), 0) AS success_rate,
-  count(*) FILTER (WHERE NOT u.verified) AS unverified_episodes
+  count(*) FILTER (WHERE NOT u.verified) AS unverified_episodes, u.policy_id
 FROM episodes e JOIN runs u USING (file_sha256)
-GROUP BY u.method, u.profile, e.suite, e.axis, e.cell
-ORDER BY u.method, u.profile, e.suite, e.axis, e.cell""",
-    # Arms are (method, profile); each unordered pair of arms appears once, lower arm first.
+GROUP BY u.policy_id, u.method, u.profile, e.suite, e.axis, e.cell
+ORDER BY u.policy_id NULLS FIRST, u.method, u.profile, e.suite, e.axis, e.cell""",
+    # Arms are (method, profile) of one policy (runs.policy_id): two policies' episodes never pair. Each
+    # unordered pair of arms appears once, lower arm first.
     "paired_outcomes": """
 WITH arm AS (
-  SELECT e.*, u.method, u.profile, u.verified FROM episodes e JOIN runs u USING (file_sha256)
+  SELECT e.*, u.method, u.profile, u.verified, u.policy_id FROM episodes e JOIN runs u USING (file_sha256)
   WHERE e.initial_state_sha256 IS NOT NULL)
 SELECT a.method AS method_a, a.profile AS profile_a, b.method AS method_b, b.profile AS profile_b,
   a.suite, a.task, a.axis, a.cell, a.initial_state_sha256, a.episode_id AS episode_a, b.episode_id AS episode_b,
-  a.success AS success_a, b.success AS success_b, a.verified AS verified_a, b.verified AS verified_b
+  a.success AS success_a, b.success AS success_b, a.verified AS verified_a, b.verified AS verified_b, a.policy_id
 FROM arm a JOIN arm b ON a.initial_state_sha256 = b.initial_state_sha256
+  AND a.policy_id IS NOT DISTINCT FROM b.policy_id
   AND a.suite IS NOT DISTINCT FROM b.suite AND a.task IS NOT DISTINCT FROM b.task
   AND a.axis IS NOT DISTINCT FROM b.axis AND a.cell IS NOT DISTINCT FROM b.cell
   AND (a.method < b.method OR (a.method = b.method AND a.profile < b.profile))""",

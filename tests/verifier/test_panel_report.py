@@ -8,15 +8,17 @@ pair with town of the other. The panel tables must not.
 from __future__ import annotations
 
 import re
+from collections import Counter
 from pathlib import Path
 
+import duckdb
 import pytest
 
 from schema.hashing import sha256_text
 from schema.io import TraceWriter
 from schema.records import Episode, PolicyInfo, Step
 from town_core.interface import TownInterface
-from verifier import stats
+from verifier import db, stats
 from verifier.audit_report import write_report
 
 POLICIES = {"p-one": PolicyInfo(policy_id="p-one", parameter_sha256="aa" * 32),
@@ -50,11 +52,17 @@ def _trace(town: TownInterface, path: Path, policy: str, method: str) -> Path:
 
 
 @pytest.fixture(scope="module")
-def report(make_town, tmp_path_factory: pytest.TempPathFactory) -> tuple[str, set[str]]:  # type: ignore[no-untyped-def]
+def panel(make_town, tmp_path_factory: pytest.TempPathFactory) -> Path:  # type: ignore[no-untyped-def]
     folder = tmp_path_factory.mktemp("panel")
     for policy, method in OUTCOMES:
         town = make_town(method=method, run_id=f"{policy}-{method}")
         _trace(town, folder / f"eval-{policy}-{method}-s0.mcap", policy, method)
+    return folder
+
+
+@pytest.fixture(scope="module")
+def report(panel: Path) -> tuple[str, set[str]]:
+    folder = panel
     written = write_report([str(folder)], folder / "out")
     return (folder / "out" / "report.md").read_text(encoding="utf-8"), {p.name for p in written}
 
@@ -107,3 +115,24 @@ def test_each_policy_has_its_own_sections_and_plots(report: tuple[str, set[str]]
         k = sum(_count(c) for c in OUTCOMES[(policy, "base")])
         assert base[-1] == f"{100 * k / 8:.1f} ({k}/8)"
     assert "panel_differences.png" in names and "sr_by_axis.png" not in names
+
+
+def test_the_audit_views_count_and_pair_within_each_policy(panel: Path, tmp_path: Path) -> None:
+    """`sr_by_cell` has a row per policy and arm; `paired_outcomes` pairs only one policy's arms."""
+    out = tmp_path / "audit.duckdb"
+    db.build(sorted(panel.glob("*.mcap")), out, progress=False)
+    with duckdb.connect(str(out), read_only=True) as con:
+        cells = con.execute("SELECT policy_id, method, axis, successes, judged FROM sr_by_cell").fetchall()
+        pairs = con.execute("SELECT policy_id, method_a, method_b, success_a, success_b"
+                            " FROM paired_outcomes").fetchall()
+    expected_cells = {(policy, method, axis, _count(results), 4)
+                      for (policy, method), outcomes in OUTCOMES.items()
+                      for (_, axis), results in zip(CELLS, outcomes, strict=True)}  # fmt: skip
+    assert set(cells) == expected_cells and len(cells) == len(expected_cells)
+    expected_pairs: Counter[tuple[str, str, str, bool, bool]] = Counter()
+    for policy in POLICIES:
+        for base, town in zip(OUTCOMES[(policy, "base")], OUTCOMES[(policy, "town")], strict=True):
+            for a, b in zip(base, town, strict=True):
+                expected_pairs[(policy, "base", "town", bool(a), bool(b))] += 1
+    # 2 policies x 8 shared states: 16 pairs; pairing across policies would give 32.
+    assert Counter(pairs) == expected_pairs and len(pairs) == 16
