@@ -18,6 +18,7 @@ import numpy as np
 import numpy.typing as npt
 
 from replay.sim.axes import CELL_AXES, Perturbation, perturbation, visuals_for
+from replay.sim.layouts import sample_layout
 from replay.sim.objects import ObjectClass
 from replay.sim.render import FrameRenderer
 from replay.sim.scene import (
@@ -29,7 +30,7 @@ from replay.sim.scene import (
     build_mjcf,
     nominal_camera,
 )
-from replay.sim.tasks import SimTask, layout_rng, sample_layout
+from replay.sim.tasks import SimTask, layout_rng
 
 PHYSICS_DT = 0.002
 SUBSTEPS = 25

@@ -205,7 +205,8 @@ def test_unknown_task_lists_nearest_names() -> None:
 
 
 def test_spatial_clause_picks_exactly_one_bowl_in_every_layout() -> None:
-    from replay.sim.tasks import _REGISTRY, _holds, layout_rng, sample_layout
+    from replay.sim.layouts import _holds, sample_layout
+    from replay.sim.tasks import _REGISTRY, layout_rng
 
     for task in tasks("spatial"):
         clause = _REGISTRY[task.name][1].clause

@@ -15,20 +15,16 @@ import pytest
 
 from replay.sim.axes import CELL_AXES
 from replay.sim.env import TabletopEnv
+from replay.sim.layouts import _TEMPLATE_STREAMS, _build, _template, _valid, sample_layout
 from replay.sim.tasks import (
     _REGISTRY,
-    _TEMPLATE_STREAMS,
     JITTER_GAP,
     JITTER_XY,
     MIN_GAP,
     NOMINAL_REGION,
     WIDE_REGION,
-    _build,
     _name_seed,
-    _template,
-    _valid,
     layout_rng,
-    sample_layout,
 )
 
 NAMES = list(_REGISTRY)
