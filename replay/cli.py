@@ -147,6 +147,12 @@ def add_import_arguments(p: argparse.ArgumentParser) -> None:
                     help="import only episodes whose logged method is this (and re-resolve with it)")  # fmt: skip
     # For re-resolved routes (without --routes); logged openpi prompts are pi05's.
     add_profile_arguments(lr, renderer="pi05")
+    lr.add_argument("--foxglove", action="store_true",
+                    help="also write Foxglove channels: the end-effector pose and path (forward kinematics of each "
+                         "logged PiPER state; beside it, the pose of its commands replayed on the model) and a log "
+                         "line per route")  # fmt: skip
+    lr.add_argument("--model", default=None,
+                    help="--foxglove: MJCF of the arm (default: piper-control's PiPER, as town replay)")  # fmt: skip
     lr.add_argument("--force", action="store_true", help="overwrite --out if it exists")
 
 
@@ -160,9 +166,12 @@ def run_import_command(args: argparse.Namespace) -> int:
     if not root.is_dir():
         raise UsageError(f"{root}: no such dataset folder")
     routes = Path(args.routes) if args.routes else None
+    model = Path(args.model) if args.model is not None else None
+    if model is not None and args.foxglove and not model.is_file():
+        raise UsageError(f"--model {model}: no such file")
     result = import_lerobot(root, Path(args.out), routes=routes, config=None if routes else config,
                             policy_id=args.policy, policy_sha256=args.policy_sha256, force=args.force,
-                            method=args.method)  # fmt: skip
+                            method=args.method, foxglove=args.foxglove, model=model)  # fmt: skip
     skipped = f", {result.skipped} of other methods skipped" if result.skipped else ""
     language = f", {result.language_routes} routes of language annotations" if result.language_routes else ""
     unrouted = f" ({result.language_unrouted} without a route in --routes)" if result.language_unrouted else ""

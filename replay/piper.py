@@ -50,6 +50,7 @@ __all__ = [
     "PiperModel",
     "PiperReplayReport",
     "Spike",
+    "ee_poses",
     "forward_kinematics",
     "load_piper_model",
     "plot_ee_path",
@@ -282,16 +283,28 @@ def forward_kinematics(piper: PiperModel, states: Sequence[Sequence[float]] | np
 
     Promises: pure kinematics (no dynamics, no velocity), joints outside the state (none for the PiPER) at qpos0.
     """
+    return ee_poses(piper, states)[0]
+
+
+def ee_poses(piper: PiperModel, states: Sequence[Sequence[float]] | np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """World poses of the end-effector site for T 7-layout joint states: positions (T x 3, m) and unit
+    quaternions (T x 4, MuJoCo's w, x, y, z order).
+
+    Promises: the positions are exactly `forward_kinematics`'s (it is this function); the quaternion is the site's
+    world orientation (`site_xmat`; the site `load_piper_model` adds sits on the hand's body unrotated).
+    """
     rows = _rows(states, "states")
     model = piper.model
     data = mujoco.MjData(model)
     site = model.site(piper.ee_site).id
     positions = np.empty((rows.shape[0], 3))
+    quaternions = np.empty((rows.shape[0], 4))
     for t, state in enumerate(rows):
         _set_qpos(piper, data.qpos, state)
         mujoco.mj_kinematics(model, data)
         positions[t] = data.site_xpos[site]
-    return positions
+        mujoco.mju_mat2Quat(quaternions[t], data.site_xmat[site])
+    return positions, quaternions
 
 
 @dataclass(frozen=True)

@@ -18,6 +18,14 @@ episode (a subtask, a user's interjection), written after the episode's own rout
 `<episode index>/<column>/<k>`: resolved with the frozen configuration, or, with a route trace, the route of that
 input id it holds (rows without one are counted in `ImportResult.language_unrouted`). No step runs under them: they
 record what the gate decides for each instruction the episode was given.
+
+With `foxglove=True` (`--foxglove`) the trace also carries the optional Foxglove channels (`replay.foxglove_frames`):
+per frame the end-effector's pose (`world` -> `ee`), computed from the logged joint state by forward kinematics on
+the PiPER MuJoCo model (`replay.piper.ee_poses`, the kinematics `town replay` compares with), the path so far every
+`PATH_EVERY` frames and at the episode's last frame, each at its frame's log time; and each route as a log line.
+When the logged actions are the PiPER's joint commands (in the state's layout), each pose message also holds the
+replayed pose (`world` -> `ee_replayed`): the commands replayed on the model from the first logged state, as
+`town replay` replays them, so that Foxglove shows where the arm and the model part.
 """
 
 from __future__ import annotations
@@ -27,14 +35,20 @@ import sys
 import uuid
 from dataclasses import dataclass, replace
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 from tqdm import tqdm
 
+from replay.foxglove_frames import PATH_EVERY, PoseChannels, Write, pose_of
 from replay.lerobot.dataset import LoggedDataset, LoggedEpisode, read_dataset
 from replay.lerobot.episodes import LanguageRow
+from replay.lerobot.format import INFO_PATH, STATE_FEATURE
+from replay.piper_report import STATE_NAMES
 from schema.clock import EpisodeClock
+from schema.constants import TOPIC_FOXGLOVE_ROUTE_LOG
 from schema.errors import DataError, TraceError, UsageError
+from schema.foxglove import FoxgloveMessage, route_log, time_of_ns
 from schema.hashing import sha256_bytes, sha256_text
 from schema.outputs import check_file_output, publish
 from schema.reader import iter_trace
@@ -43,6 +57,9 @@ from schema.writer import TraceWriter
 from town_core.config import TownConfig
 from town_core.interface import TownInterface
 from town_core.render import prompt_renderer
+
+if TYPE_CHECKING:
+    from replay.piper import PiperModel
 
 BACKEND = "lerobot"
 DEFAULT_RENDERER = "pi05"
@@ -92,17 +109,24 @@ def import_lerobot(
     progress: bool = True,
     town: TownInterface | None = None,
     method: str | None = None,
+    foxglove: bool = False,
+    model: Path | None = None,
 ) -> ImportResult:
     """Write the LeRobot dataset at `root` as the trace `out`; nothing is written unless the whole import succeeds.
 
     With `routes`, the header and the routes come from that route trace (whose header must name the policy);
     without, from `town` (or `TownInterface(config or TownConfig(renderer="pi05"))`) with the policy given by
     `policy_id` and `policy_sha256`. With `method`, only the episodes whose logged `method` extra is that
-    method are imported (a trace holds one method: import a mixed dataset once per method).
+    method are imported (a trace holds one method: import a mixed dataset once per method). With `foxglove`, the
+    end-effector pose and path (forward kinematics of each logged state on the PiPER model `model`, default
+    piper-control's) and a log line per route go to the optional Foxglove channels.
     `DatasetError`/`DataError` for bad data, `UsageError` for misuse.
     """
     root, out = Path(root), Path(out)
-    _check_output(out, force, (root, routes))
+    if model is not None and not foxglove:
+        raise UsageError("--model needs --foxglove (the model gives the end-effector poses)")
+    _check_output(out, force, (root, routes, model))
+    piper = _load_piper(model) if foxglove else None  # a bad model is an error before the dataset is read
     policy = _policy_option(policy_id, policy_sha256)
     if routes is not None and (config is not None or town is not None):
         raise UsageError("a route trace brings its own configuration: pass either --routes or a configuration")
@@ -121,6 +145,7 @@ def import_lerobot(
         dataset = replace(dataset, episodes=kept)
         if config is not None:
             config = replace(config, method=method)
+    replays = piper is not None and _check_piper_data(dataset, piper)
     language: list[list[Route]]
     if routes is not None:
         header, recorded = _read_routes(Path(routes), policy)
@@ -141,7 +166,7 @@ def import_lerobot(
             plan.append(town.resolve(e.task, input_id=str(e.index)).route)
             language.append([town.resolve(row.content, input_id=i).route for i, row in _language_rows(e)])
         origin = "re_resolved"
-    mismatches = _write(dataset, header, plan, language, origin, out, progress, force)
+    mismatches = _write(dataset, header, plan, language, origin, out, progress, force, piper, replays)
     steps = sum(len(e.frames) for e in dataset.episodes)
     count = len(dataset.episodes)
     matched = count if origin == "recorded" else 0
@@ -149,6 +174,57 @@ def import_lerobot(
     rows = sum(len(_language_ids(e)) for e in dataset.episodes)
     return ImportResult(out, count, steps, matched, count - matched, tuple(mismatches), skipped, routed,
                         rows - routed)  # fmt: skip
+
+
+def _load_piper(model: Path | None) -> PiperModel:
+    """The PiPER model the end-effector poses are computed on (`replay.piper.load_piper_model`)."""
+    from replay.piper import load_piper_model
+
+    return load_piper_model(model)
+
+
+def _check_piper_data(dataset: LoggedDataset, piper: PiperModel) -> bool:
+    """Whether the logged commands replay on the arm: every action in the state's 7-layout (7 values, named as the
+    state's columns or unnamed). `UsageError` unless every frame's state is the PiPER's 7-layout (what forward
+    kinematics takes), or when the commands would replay but the dataset's fps is beyond the model's timestep."""
+    from replay.piper import simulate
+
+    widths = sorted({len(f.state) for e in dataset.episodes for f in e.frames} - {len(STATE_NAMES)})
+    if widths:
+        raise UsageError(f"{dataset.root / INFO_PATH}: field 'features.{STATE_FEATURE}.shape': --foxglove needs the "
+                         f"PiPER's {len(STATE_NAMES)} joint values per frame ({', '.join(STATE_NAMES)}), found "
+                         f"{widths[0]}")  # fmt: skip
+    frames = [f for e in dataset.episodes for f in e.frames]
+    if not frames or any(len(f.action) != len(STATE_NAMES) for f in frames):
+        return False
+    if dataset.action_names and dataset.state_names and dataset.action_names != dataset.state_names:
+        return False  # another action space (an end-effector pose, say) of the same width
+    simulate(piper, [frames[0].action], dataset.fps)  # the fps check of every episode's replay, before writing
+    return True
+
+
+Poses = tuple[np.ndarray, np.ndarray]
+
+
+def _episode_poses(piper: PiperModel, episode: LoggedEpisode, fps: float, replays: bool) -> tuple[Poses, Poses | None]:
+    """The end-effector poses of the episode's logged states and (with `replays`) of its commands replayed on the
+    model from the first logged state (positions T x 3, quaternions T x 4 w-first; `replay.piper.ee_poses`)."""
+    from replay.piper import ee_poses, simulate
+
+    states = np.array([f.state for f in episode.frames], dtype=np.float64)
+    if not replays:
+        return ee_poses(piper, states), None
+    actions = np.array([f.action for f in episode.frames], dtype=np.float64)
+    return ee_poses(piper, states), ee_poses(piper, simulate(piper, actions, fps, initial_state=states[0]))
+
+
+def _foxglove(writer: TraceWriter, log_time_ns: int) -> Write:
+    """Writes a Foxglove message at `log_time_ns`."""
+
+    def write(topic: str, message: FoxgloveMessage) -> None:
+        writer.write_foxglove(topic, message, log_time_ns)
+
+    return write
 
 
 def _language_rows(episode: LoggedEpisode) -> list[tuple[str, LanguageRow]]:
@@ -257,8 +333,13 @@ def _episode_record(dataset: LoggedDataset, episode: LoggedEpisode, route: Route
 
 
 def _write(dataset: LoggedDataset, header: RunHeader, plan: list[Route], language: list[list[Route]], origin: str,
-           out: Path, progress: bool, force: bool) -> list[str]:  # fmt: skip
-    """Write the trace to a temporary file beside `out` and rename it into place; returns the prompt mismatches."""
+           out: Path, progress: bool, force: bool, piper: PiperModel | None = None,
+           replays: bool = False) -> list[str]:  # fmt: skip
+    """Write the trace to a temporary file beside `out` and rename it into place; returns the prompt mismatches.
+
+    With `piper`, also the Foxglove channels: each route as a log line, each frame's end-effector pose (and, with
+    `replays`, its replayed pose), the path.
+    """
     assert header.policy is not None
     render = prompt_renderer(header.renderer)
     generator, generator_sha256 = header.policy.policy_id, header.policy.parameter_sha256
@@ -281,12 +362,18 @@ def _write(dataset: LoggedDataset, header: RunHeader, plan: list[Route], languag
                         f"episode {episode.index}: logged prompt {prompt_sha256[:SHORT_HASH]}..., route "
                         f"{route.route_id} p* {route.resolved_prompt_sha256[:SHORT_HASH]}..."
                     )
-                writer.write(route, log_time_ns=start)
-                for instruction in spoken:  # routes of the episode's language annotations (no steps run under them)
-                    writer.write(instruction, log_time_ns=start)
+                # The episode's route, then the routes of its language annotations (no steps run under them).
+                for written in (route, *spoken):
+                    writer.write(written, log_time_ns=start)
+                    if piper is not None:
+                        _foxglove(writer, start)(TOPIC_FOXGLOVE_ROUTE_LOG, route_log(written, start))
                 episode_id = EPISODE_ID.format(index=episode.index)
-                for frame in episode.frames:
+                poses, replayed, channels = None, None, PoseChannels()
+                if piper is not None and episode.frames:
+                    poses, replayed = _episode_poses(piper, episode, dataset.fps, replays)
+                for i, frame in enumerate(episode.frames):
                     state = np.asarray(frame.state, dtype="<f8")
+                    log_time_ns = clock.at(max(0.0, frame.timestamp - first))
                     writer.write(
                         Step(
                             episode_id=episode_id,
@@ -300,8 +387,14 @@ def _write(dataset: LoggedDataset, header: RunHeader, plan: list[Route], languag
                             generator=generator,
                             generator_sha256=generator_sha256,
                         ),
-                        log_time_ns=clock.at(max(0.0, frame.timestamp - first)),
+                        log_time_ns=log_time_ns,
                     )
+                    if poses is not None:  # the frame's end-effector pose, and the path so far
+                        write, stamp = _foxglove(writer, log_time_ns), time_of_ns(log_time_ns)
+                        again = None if replayed is None else pose_of(replayed[0][i], replayed[1][i])
+                        channels.pose(write, stamp, pose_of(poses[0][i], poses[1][i]), again)
+                        if i % PATH_EVERY == 0 or i == len(episode.frames) - 1:
+                            channels.path(write, stamp)
                 writer.write(_episode_record(dataset, episode, route, origin), log_time_ns=clock.latest())
                 bar.update(len(episode.frames))
         # Exclusive without force (a concurrent import to `out` loses), os.replace with it.
