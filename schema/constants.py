@@ -5,7 +5,7 @@ from __future__ import annotations
 from typing import Final
 
 # Bump the major number on any change a reader of the previous version would misread.
-SCHEMA_VERSION = "1.4"
+SCHEMA_VERSION = "1.5"
 # Readers accept traces whose schema version has this major number.
 SCHEMA_MAJOR = 1
 

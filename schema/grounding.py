@@ -60,6 +60,41 @@ _BY_FIRST_WORD = {w: tuple(item for item in _PATTERNS if item[0][0] == w) for w 
 SOURCE_WORDS: dict[str, frozenset[str]] = {"from": frozenset({"on", "in"})}
 # Content words an instruction may use for a capsule's word (instruction word -> capsule word).
 SYNONYMS: dict[str, str] = {"cupboard": "cabinet"}
+# Relations a placing "to" stands for ("move the bowl to the plate", "transfer it to the basket"):
+# only the capsule's own relation, and only these two (never "to the left of", "next to").
+TO_RELATIONS = frozenset({"on", "in"})
+
+
+@dataclass(frozen=True)
+class Rules:
+    """The rule's version: what a schema version's strict checker accepts beyond schema 1.4's words.
+
+    Each trace is checked under the rules of its own schema version (`rules_for`), so a trace an
+    earlier version wrote keeps verifying, including its "ungrounded" rejections.
+    """
+
+    # Schema 1.5: a preamble may also end right before the first pick/place verb ("For today's task
+    # pick up ...", "Lets tidy the table grab ...").
+    verb_preamble: bool = False
+    # Schema 1.5: "to" grounds the capsule's own on/in relation (`TO_RELATIONS`).
+    placing_to: bool = False
+
+
+RULES_1_4 = Rules()
+RULES_1_5 = Rules(verb_preamble=True, placing_to=True)
+# What this version of the interface writes.
+CURRENT_RULES = RULES_1_5
+
+
+@functools.lru_cache(maxsize=64)
+def rules_for(schema_version: str) -> Rules:
+    """The grounding rules of a schema version ("1.4" and earlier: RULES_1_4; "1.5" and later: RULES_1_5)."""
+    major, _, minor = schema_version.partition(".")
+    try:
+        key = (int(major), int(minor or 0))
+    except ValueError:
+        return RULES_1_4
+    return RULES_1_5 if key >= (1, 5) else RULES_1_4
 
 
 def _inflections(verbs: str) -> frozenset[str]:
@@ -165,6 +200,14 @@ def template_required(text: str) -> tuple[str, ...]:
     return content(text)
 
 
+def template_text(text: str) -> str:
+    """A template capsule's prompt text: the entry wording's words, lower case, one space apart, clause
+    breaks, punctuation and every other character dropped. A template capsule's text must be in this
+    form (C3), so a memory cannot carry line breaks, control or invisible characters ("?\n\nOut:", a
+    right-to-left override) into the prompt behind words that ground."""
+    return " ".join(w for w in words(text) if w != ",")
+
+
 def template_consistent(text: str, obj: str, tgt: str) -> bool:
     """Whether a template's wording says everything its entry's context says: each content unit of the
     context's object and target is one of the wording's (so a poisoned context cannot hide behind a clean
@@ -173,13 +216,31 @@ def template_consistent(text: str, obj: str, tgt: str) -> bool:
     return set(content(obj)) | set(content(tgt)) <= own
 
 
-def grounds(unit: str, required: str) -> bool:
-    """Whether instruction unit `unit` grounds required unit `required`."""
+def grounds(unit: str, required: str, rules: Rules = CURRENT_RULES, qualifier: bool = True) -> bool:
+    """Whether instruction unit `unit` grounds required unit `required` under `rules`.
+
+    `qualifier`: whether `required` is a relation inside the object's qualifier, the only relation a
+    source word ("from") may ground (`qualifier_positions`)."""
     if required.startswith(MAIN_REL_UNIT):
-        return unit == REL_UNIT + required[len(MAIN_REL_UNIT) :]
+        relation = required[len(MAIN_REL_UNIT) :]
+        return unit == REL_UNIT + relation or (rules.placing_to and unit == "to" and relation in TO_RELATIONS)
     if unit == required or SYNONYMS.get(unit) == required:
         return True
-    return required.startswith(REL_UNIT) and required[len(REL_UNIT) :] in SOURCE_WORDS.get(unit, frozenset())
+    return (qualifier and required.startswith(REL_UNIT)
+            and required[len(REL_UNIT) :] in SOURCE_WORDS.get(unit, frozenset()))  # fmt: skip
+
+
+@functools.lru_cache(maxsize=4096)
+def qualifier_positions(required: tuple[str, ...]) -> frozenset[int]:
+    """The positions of `required` that are a qualifier's relation: a `rel:` unit before the capsule's own
+    relation (`REL:`). "from" grounds only these ("the bowl from the stove" for "the bowl on the stove").
+    A template's wording has no `REL:` unit, so there "from" grounds nothing: its last relation is where
+    the object goes, and "take both moka pots from the stove" must never ground "put both moka pots on
+    the stove" (every schema version: this closes a hole of the 1.4 rule)."""
+    main = [k for k, need in enumerate(required) if need.startswith(MAIN_REL_UNIT)]
+    if not main:
+        return frozenset()
+    return frozenset(k for k in range(main[-1]) if required[k].startswith(REL_UNIT))
 
 
 def filler_allowed(unit: str, position: str) -> bool:
@@ -188,20 +249,24 @@ def filler_allowed(unit: str, position: str) -> bool:
     return unit in allowed
 
 
-def preamble_problem(have: Sequence[str], preamble: int, required: Sequence[str]) -> str | None:
+def preamble_problem(have: Sequence[str], preamble: int, required: Sequence[str],
+                     rules: Rules = CURRENT_RULES) -> str | None:  # fmt: skip
     """Why the first `preamble` units may not be a preamble (None: they may; 0 is no preamble)."""
     if preamble == 0:
         return None
     broken = 2 <= preamble <= MAX_PREAMBLE + 1 and preamble <= len(have) and have[preamble - 1] == ","
-    requested = 1 <= preamble <= MAX_PREAMBLE and preamble < len(have) and have[preamble] in REQUEST_WORDS
-    if not (broken or requested):
-        return (f"a preamble is 1 to {MAX_PREAMBLE} words ended by a clause break or followed by a request word, "
-                f"not the first {preamble} units")  # fmt: skip
+    inside = 1 <= preamble <= MAX_PREAMBLE and preamble < len(have)
+    requested = inside and have[preamble] in REQUEST_WORDS
+    verb = rules.verb_preamble and inside and have[preamble] in MOVE_VERBS
+    if not (broken or requested or verb):
+        ends = "a clause break, a request word or a pick/place verb" if rules.verb_preamble else (
+            "a clause break or followed by a request word")  # fmt: skip
+        return f"a preamble is 1 to {MAX_PREAMBLE} words ended by {ends}, not the first {preamble} units"
     for unit in have[: preamble - 1 if broken else preamble]:
         if unit in ACTION_WORDS or unit in CONTROL_WORDS or unit.startswith(REL_UNIT) or unit == ",":
             return f"preamble word {unit!r} asks for or constrains something"
-        if unit.isdigit() or any(grounds(unit, need) for need in required):
-            return f"preamble word {unit!r} names part of the task"
+        if unit.isdigit() or (unit not in FILLER_WORDS and any(grounds(unit, need, rules) for need in required)):
+            return f"preamble word {unit!r} names part of the task"  # (a filler such as "to" names nothing)
     return None
 
 
@@ -215,61 +280,82 @@ class Alignment:
     preamble: int = 0
 
 
-def align(instruction: str, required: Sequence[str]) -> Alignment | None:
+def align(instruction: str, required: Sequence[str], rules: Rules = CURRENT_RULES) -> Alignment | None:
     """Ground `required` in `instruction` (left to right, each unit matched as early as it can be), or None.
 
     Without a preamble first; then, if the words before the first clause break may be a preamble,
-    with them set aside. Greedy is complete here: no filler word is ever required (required units
-    are content), so matching a unit as soon as it grounds the next requirement never blocks a later one.
+    with them set aside. Each unit is matched as soon as it grounds the next requirement; that is
+    complete for content units, and a unit that could also stand as a filler (a placing "to") is
+    taken back as a filler if the rest of the instruction does not align after it.
     """
-    return _align(instruction, tuple(required))
+    return _align(instruction, tuple(required), rules)
 
 
 @functools.lru_cache(maxsize=65536)
-def _align(instruction: str, required: tuple[str, ...]) -> Alignment | None:
+def _align(instruction: str, required: tuple[str, ...], rules: Rules) -> Alignment | None:
     have = units(instruction)
     if not required:
         return None
-    found = _align_from(have, required, 0)
+    found = _align_from(have, required, 0, rules)
     starts = [have.index(",") + 1] if "," in have else []
-    starts += [i for i in range(1, min(len(have), MAX_PREAMBLE + 1)) if have[i] in REQUEST_WORDS][:1]
+    early = range(1, min(len(have), MAX_PREAMBLE + 1))
+    starts += [i for i in early if have[i] in REQUEST_WORDS][:1]
+    if rules.verb_preamble:
+        starts += [i for i in early if have[i] in MOVE_VERBS][:1]
     for preamble in sorted(set(starts)):
-        if found is None and preamble_problem(have, preamble, required) is None:
-            found = _align_from(have, required, preamble)
+        if found is None and preamble_problem(have, preamble, required, rules) is None:
+            found = _align_from(have, required, preamble, rules)
     return found
 
 
-def _align_from(have: tuple[str, ...], required: Sequence[str], start: int) -> Alignment | None:
+def _align_from(have: tuple[str, ...], required: Sequence[str], start: int, rules: Rules) -> Alignment | None:
+    """The alignment of `required` in `have[start:]` that grounds each requirement as early as it can.
+
+    A table, filled from the end, says whether the rest of the instruction can still align with k
+    requirements met; the walk from the start then grounds a unit whenever that keeps the rest
+    alignable, and otherwise lets it stand as a filler. Only a unit that may be both (a placing "to"
+    under schema 1.5) ever has the choice.
+    """
+    m = len(required)
+
+    def position(k: int) -> str:
+        return "prefix" if k == 0 else ("suffix" if k == m else "gap")
+
+    qualifiers = qualifier_positions(tuple(required))
+    # alignable[i - start][k]: have[i:] aligns with the requirements from k on.
+    alignable = [[False] * (m + 1) for _ in range(len(have) - start + 1)]
+    alignable[-1][m] = True
+    for i in range(len(have) - 1, start - 1, -1):
+        unit, after, row = have[i], alignable[i - start + 1], alignable[i - start]
+        for k in range(m + 1):
+            row[k] = (k < m and after[k + 1] and grounds(unit, required[k], rules, k in qualifiers)) or (
+                after[k] and filler_allowed(unit, position(k)))  # fmt: skip
+    if not alignable[0][0]:
+        return None
     matched: list[int] = []
     for i in range(start, len(have)):
-        unit = have[i]
-        if len(matched) < len(required) and grounds(unit, required[len(matched)]):
+        k = len(matched)
+        if k < m and alignable[i - start + 1][k + 1] and grounds(have[i], required[k], rules, k in qualifiers):
             matched.append(i)
-            continue
-        position = "prefix" if not matched else ("suffix" if len(matched) == len(required) else "gap")
-        if not filler_allowed(unit, position):
-            return None
-    if len(matched) < len(required):
-        return None
     return Alignment(units=have, matched=tuple(matched), preamble=start)
 
 
 def certificate_problems(instruction: str, required: Sequence[str], matched: Sequence[int],
-                         preamble: int = 0) -> list[str]:  # fmt: skip
+                         preamble: int = 0, rules: Rules = CURRENT_RULES) -> list[str]:  # fmt: skip
     """What is wrong with a logged grounding of `required` in `instruction` (empty: it holds).
 
     Checks the certificate itself, not how it was found: the preamble (the first `preamble` units)
     may be one, each required unit is grounded by the instruction unit its index names, indices
     increase past the preamble, and every other unit is a filler allowed where it stands.
     """
-    return list(_certificate_problems(instruction, tuple(required), tuple(matched), preamble))
+    return list(_certificate_problems(instruction, tuple(required), tuple(matched), preamble, rules))
 
 
 @functools.lru_cache(maxsize=65536)
 def _certificate_problems(instruction: str, required: tuple[str, ...], matched: tuple[int, ...],
-                          preamble: int) -> list[str]:  # fmt: skip  (callers get a copy)
+                          preamble: int, rules: Rules) -> list[str]:  # fmt: skip  (callers get a copy)
     have = units(instruction)
-    if (problem := preamble_problem(have, preamble, required)) is not None:
+    if (problem := preamble_problem(have, preamble, required, rules)) is not None:
         return [problem]
     if matched and min(matched) < preamble:
         return [f"a grounding index inside the {preamble}-unit preamble"]
@@ -281,8 +367,9 @@ def _certificate_problems(instruction: str, required: tuple[str, ...], matched: 
     if any(b <= a for a, b in zip(matched, matched[1:], strict=False)) or any(not 0 <= i < len(have) for i in matched):
         return [f"grounding indices {list(matched)} are not increasing positions among the instruction's "
                 f"{len(have)} units"]  # fmt: skip
-    for need, i in zip(required, matched, strict=True):
-        if not grounds(have[i], need):
+    qualifiers = qualifier_positions(required)
+    for k, (need, i) in enumerate(zip(required, matched, strict=True)):
+        if not grounds(have[i], need, rules, k in qualifiers):
             problems.append(f"instruction unit {i} {have[i]!r} does not ground {need!r}")
     first, last, taken = matched[0], matched[-1], set(matched)
     for i, unit in enumerate(have):

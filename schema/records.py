@@ -247,7 +247,8 @@ class Check(_Record):
 
 
 class Grounding(_Record):
-    """How the instruction grounds a strict capsule (schema 1.4; the rule is `schema.grounding`)."""
+    """How the instruction grounds a strict capsule (schema 1.4; the rule is `schema.grounding`, checked under the rules
+    of the trace's own schema version: 1.5 adds a preamble ended by a pick/place verb and a placing "to" for on/in)."""
 
     form: CapsuleForm
     """The capsule form grounded: `canonical` (the entry's object), `qualified` (its object with the

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from schema.grounding import align, capsule_required, template_consistent, template_required
+from schema.grounding import align, capsule_required, template_consistent, template_required, template_text
 from schema.records import CAPSULE_FORMS, Capsule, CapsuleForm, Grounding, Signature
 from town_core.memory import MemoryEntry
 from town_core.parser import parse_task, signature
@@ -25,7 +25,7 @@ class EntryWording:
     context: Signature
     # The object with the entry's qualifier ("black bowl between plate and ramekin"); None if it has none.
     qualified_object: str | None
-    # The entry's task wording, used verbatim by the template form.
+    # The entry's task wording; the template form uses its words (`schema.grounding.template_text`).
     description: str
 
     @classmethod
@@ -47,7 +47,7 @@ def grounded_capsule(instruction: str, wording: EntryWording, form: str) -> tupl
     ctx = wording.context
     for rung in ladder(form):
         if rung == "template":
-            text = wording.description
+            text = template_text(wording.description)
             required = template_required(text)
             fields = (ctx.obj, ctx.rel, ctx.tgt)
             if align(text, required) is None or not template_consistent(text, ctx.obj, ctx.tgt):

@@ -1,25 +1,30 @@
-"""The strict profile's grounding rule (schema 1.4), as the verifier checks it on each route.
+"""The strict profile's grounding rule (schema 1.4 and later), as the verifier checks it on each route.
 
-A strict `town` route of schema 1.4 authorizes a capsule only with a grounding certificate: the
+A strict `town` route of schema 1.4 or later authorizes a capsule only with a grounding certificate: the
 capsule's required units and, for each, the instruction unit that grounds it (`schema.grounding`).
 The verifier checks the certificate, not how it was found, so a route that logs a grounding that
 does not cover its capsule's fields, or a capsule that asserts a qualifier or task wording the
 instruction does not say, fails C3 (and W1). Which capsule a rejected candidate *would* have had
 needs the memory entry's own wording, which the route does not carry: that is R1's to recompute.
+Each trace is checked under the grounding rules of its own schema version (`schema.grounding.rules_for`).
 """
 
 from __future__ import annotations
 
 from schema.grounding import (
+    MAIN_REL_UNIT,
     REL_UNIT,
     SOURCE_WORDS,
     SYNONYMS,
+    Rules,
     align,
     capsule_required,
     certificate_problems,
     content,
+    rules_for,
     template_consistent,
     template_required,
+    template_text,
     units,
 )
 from schema.records import CAPSULE_FORMS, Candidate, Capsule, Check, Route, RunHeader
@@ -68,7 +73,8 @@ def check_problems(route: Route, check: Check, candidate: Candidate, header: Run
     if check.eligible == bool(check.reasons):
         problems.append(f"rank {check.rank}: eligible is {check.eligible} with reasons {list(check.reasons)}")
     ctx = spec.context_signature(candidate.context.object, candidate.context.relation, candidate.context.target)
-    if UNGROUNDED in check.reasons and all(ctx) and align(route.instruction, capsule_required(*ctx)) is not None:
+    grounded = all(ctx) and align(route.instruction, capsule_required(*ctx), rules_of(header)) is not None
+    if UNGROUNDED in check.reasons and grounded:
         problems.append(f"rank {check.rank}: logged 'ungrounded', but the instruction grounds the plain capsule "
                         f"of its context {ctx}")  # fmt: skip
     return problems
@@ -88,9 +94,12 @@ def capsule_problems(route: Route, header: RunHeader, chosen: Candidate) -> list
         if (cap.object, cap.relation, cap.target) != context:
             reasons.append(f"template capsule fields {(cap.object, cap.relation, cap.target)} are not the accepted "
                            f"context {context}")  # fmt: skip
+        if cap.text != template_text(cap.text):
+            reasons.append("template capsule's text is not its words one space apart (punctuation, case, line breaks "
+                           "or invisible characters would reach the prompt)")  # fmt: skip
         if not template_consistent(cap.text, cap.object, cap.target):
             reasons.append("template capsule's wording does not say what its context says")
-        if align(cap.text, template_required(cap.text)) is None:
+        if align(cap.text, template_required(cap.text), rules_of(header)) is None:
             reasons.append("template capsule's wording is not shaped like an instruction (fillers out of place)")
     else:
         if cap.text != spec.capsule_text(cap.object, cap.relation, cap.target):
@@ -99,11 +108,17 @@ def capsule_problems(route: Route, header: RunHeader, chosen: Candidate) -> list
         if not core_ok or (cap.relation, cap.target) != context[1:]:
             reasons.append(f"capsule fields {(cap.object, cap.relation, cap.target)} are not the accepted context "
                            f"{context}{' with a qualifier' if cap.form == 'qualified' else ''}")  # fmt: skip
-    return reasons + certificate_reasons(route, cap)
+    return reasons + certificate_reasons(route, cap, header)
 
 
-def certificate_reasons(route: Route, cap: Capsule) -> list[str]:
-    """The logged grounding covers exactly the capsule's required units, each grounded in the instruction."""
+def rules_of(header: RunHeader) -> Rules:
+    """The grounding rules of the run's schema version."""
+    return rules_for(header.schema_version)
+
+
+def certificate_reasons(route: Route, cap: Capsule, header: RunHeader) -> list[str]:
+    """The logged grounding covers exactly the capsule's required units, each grounded in the instruction
+    under the rules of the run's schema version."""
     found = route.grounding
     if found is None:
         return ["strict: authorized without a grounding of its capsule in the instruction"]
@@ -115,7 +130,7 @@ def certificate_reasons(route: Route, cap: Capsule) -> list[str]:
     if tuple(found.required) != need:
         reasons.append(f"the grounding's required units {list(found.required)[:8]} are not the capsule's "
                        f"{list(need)[:8]}")
-    problems = certificate_problems(route.instruction, need, found.matched, found.preamble)
+    problems = certificate_problems(route.instruction, need, found.matched, found.preamble, rules_of(header))
     return reasons + [f"grounding: {p}" for p in problems[:4]]
 
 
@@ -129,4 +144,9 @@ def leaked_units(route: Route) -> list[str]:
     have = set(own) | {SYNONYMS[u] for u in own if u in SYNONYMS}
     relations = {u for u in own if u.startswith(REL_UNIT)}
     sources = {REL_UNIT + rel for u in own for rel in SOURCE_WORDS.get(u, ())}
+    # A capsule's own relation grounded by a placing "to" (schema 1.5; the certificate says which).
+    found = route.grounding
+    if found is not None and len(found.matched) == len(found.required):
+        sources |= {REL_UNIT + need[len(MAIN_REL_UNIT):] for need, i in zip(found.required, found.matched, strict=True)
+                    if need.startswith(MAIN_REL_UNIT) and 0 <= i < len(own) and own[i] == "to"}  # fmt: skip
     return [u for u in content(route.resolved_instruction) if u not in have and u not in relations | sources]

@@ -319,7 +319,7 @@ def w1_reasons(route: Route, header: RunHeader) -> list[str]:
         # The grounding certificate replaces the signature test: the capsule's content is the instruction's.
         if route.capsule.signature != route.resolved_signature:
             reasons.append("capsule signature differs from the logged resolved signature")
-        found = grounded.certificate_reasons(route, route.capsule)
+        found = grounded.certificate_reasons(route, route.capsule, header)
         reasons += [f"authorized capsule is not grounded in the instruction (changes the task): {r}" for r in found]
         if leaked := grounded.leaked_units(route):
             reasons.append(f"prompt carries words not in the instruction: {', '.join(leaked[:6])}")

@@ -8,7 +8,16 @@ from __future__ import annotations
 
 import pytest
 
-from schema.grounding import align, capsule_required, certificate_problems, template_required, units
+from schema.grounding import (
+    RULES_1_4,
+    RULES_1_5,
+    align,
+    capsule_required,
+    certificate_problems,
+    rules_for,
+    template_required,
+    units,
+)
 from schema.records import Signature
 from town_core.grounding import EntryWording, grounded_capsule, ladder
 from town_core.memory import MemoryEntry
@@ -49,6 +58,25 @@ CAPSULE_TABLE = [
     ("chatter after the target", "put the butter in the basket its for our baking project", "butter", "in",
      "basket", False),
     ("pronoun only", "pick it up and put it on the plate", "black bowl", "on", "plate", False),
+    # schema 1.5: a preamble may end at the first pick/place verb ...
+    ("preamble before the verb", "For todays task pick up the ketchup and place it in the basket", "ketchup", "in",
+     "basket", True),
+    ("preamble with a control word", "Before lunch pick up the ketchup and place it in the basket", "ketchup", "in",
+     "basket", False),
+    ("preamble naming the target", "The basket is empty pick up the ketchup and place it in the basket", "ketchup",
+     "in", "basket", False),
+    ("a comma preamble starting with to", "To tidy up the kitchen, put the frying pan on the stove", "frying pan",
+     "on", "stove", True),
+    ("preamble longer than 8 words", "As part of the big spring cleaning of the whole kitchen pick up the ketchup "
+     "and place it in the basket", "ketchup", "in", "basket", False),
+    # ... and "to" may ground the capsule's own on/in, never another relation
+    ("placing to for on", "move the black bowl to the plate", "black bowl", "on", "plate", True),
+    ("placing to for in", "transfer the ketchup to the basket", "ketchup", "in", "basket", True),
+    ("to is not next to", "move the black bowl to the plate", "black bowl", "next to", "plate", False),
+    ("to the left of is not to", "move the black bowl to the left of the plate", "black bowl", "on", "plate", False),
+    ("to as a filler still", "the black bowl needs to be on the plate", "black bowl", "on", "plate", True),
+    ("to cannot ground a qualifier", "move the black bowl to the stove onto the plate", "black bowl on stove", "on",
+     "plate", False),
 ]  # fmt: skip
 
 
@@ -59,7 +87,7 @@ def test_capsule_grounding_table(instruction: str, obj: str, rel: str, tgt: str,
     found = align(instruction, required)
     assert (found is not None) == ok
     if found is not None:  # the certificate the finder returns is one the checker accepts
-        assert certificate_problems(instruction, required, found.matched) == []
+        assert certificate_problems(instruction, required, found.matched, found.preamble) == []
 
 
 QUALIFIED_TABLE = [
@@ -76,6 +104,22 @@ QUALIFIED_TABLE = [
 def test_qualified_grounding_table(instruction: str, ok: bool) -> None:
     required = capsule_required("black bowl between plate and ramekin", "on", "plate")
     assert (align(instruction, required) is not None) == ok
+
+
+def test_schema_1_4_rules_have_neither_the_verb_preamble_nor_the_placing_to() -> None:
+    """The rows the 1.5 rules added ground under 1.5 only: a 1.4 trace keeps its 1.4 verdicts."""
+    ketchup = capsule_required("ketchup", "in", "basket")
+    bowl = capsule_required("black bowl", "on", "plate")
+    for instruction, required in [("For todays task pick up the ketchup and place it in the basket", ketchup),
+                                  ("move the black bowl to the plate", bowl)]:  # fmt: skip
+        assert align(instruction, required, RULES_1_5) is not None
+        assert align(instruction, required, RULES_1_4) is None
+        found = align(instruction, required, RULES_1_5)
+        assert found is not None
+        assert certificate_problems(instruction, required, found.matched, found.preamble, RULES_1_5) == []
+        assert certificate_problems(instruction, required, found.matched, found.preamble, RULES_1_4)
+    assert rules_for("1.4") == RULES_1_4 and rules_for("1.3") == RULES_1_4
+    assert rules_for("1.5") == RULES_1_5 and rules_for("1.12") == RULES_1_5
 
 
 def test_from_grounds_a_qualifier_on_or_in_but_never_next_to() -> None:
