@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import re
 import sys
 from pathlib import Path
 
@@ -116,22 +117,50 @@ def run_eval_command(args: argparse.Namespace) -> int:
     out = Path(args.out)
     resume = (config, args.jobs) if getattr(args, "engine", "local") == "ray" else None
     check_eval_output(out, force=args.force, inputs=(config.memory,), resume=resume)  # before any output
-    episodes = len(plan(config)) * len(config.methods) * len(config.panel)
-    policies = f"{len(config.panel)} policies x " if config.several else ""
-    print(f"eval {config.run_id}: {episodes} episodes ({policies}{len(config.methods)} methods, paired) -> {out}/",
-          file=sys.stderr)  # fmt: skip
     engine = getattr(args, "engine", "local")
     if engine not in ("local", "ray"):
         raise UsageError(f"--engine must be local or ray, got {engine!r}")
+    _check_ray_options(engine, getattr(args, "address", None), getattr(args, "workers", None))
     if engine == "ray":
         from replay.ray_engine import require_ray
 
         require_ray()  # a missing extra is a usage error before anything is written
+    if config.memory is not None:  # a bad memory file is one error line, before the plan line
+        from town_core.memory import load_memory
+
+        load_memory(config.memory)
+    episodes = len(plan(config)) * len(config.methods) * len(config.panel)
+    policies = f"{len(config.panel)} policies x " if config.several else ""
+    print(f"eval {config.run_id}: {episodes} episodes ({policies}{len(config.methods)} methods, paired) -> {out}/",
+          file=sys.stderr)  # fmt: skip
     result = run_eval(config, out, jobs=args.jobs, force=args.force, engine=engine,  # writes summary.json too
                       address=getattr(args, "address", None), workers=getattr(args, "workers", None))
     print(format_summary(result, config))
     print(f"traces: {', '.join(str(p) for p in result.traces)}")
     return EXIT_OK
+
+
+_RAY_ADDRESS = re.compile(r"(ray://)?[A-Za-z0-9_.\-]+:[0-9]{1,5}|\[[0-9A-Fa-f:.]+\]:[0-9]{1,5}")
+
+
+def _check_ray_options(engine: str, address: str | None, workers: int | None) -> None:
+    """--address and --workers belong to --engine ray; an address is `auto` or HOST:PORT, workers at least 1."""
+    if engine != "ray":
+        for name, value in (("--address", address), ("--workers", workers)):
+            if value is not None:
+                raise UsageError(f"{name} needs --engine ray")
+        return
+    if address is not None:
+        port = address.rsplit(":", 1)[-1]
+        if address != "auto" and not (_RAY_ADDRESS.fullmatch(address) and 1 <= int(port) <= 65535):
+            raise UsageError(f"--address {address!r}: expected auto, HOST:PORT or ray://HOST:PORT")
+        if workers is not None:
+            raise UsageError("--workers sizes a local Ray instance; with --address the cluster has its own")
+        from replay.ray_engine import probe_address
+
+        probe_address(address)  # ray.init would retry an address nothing answers at without end
+    if workers is not None and not 1 <= workers <= 4096:
+        raise UsageError(f"--workers must be between 1 and 4096, got {workers}")
 
 
 def add_import_arguments(p: argparse.ArgumentParser) -> None:
@@ -161,7 +190,8 @@ def run_import_command(args: argparse.Namespace) -> int:
     from replay.lerobot.importer import import_lerobot
     from town_core.config import TownConfig
 
-    config = TownConfig(method=args.method or "town", profile=args.profile, renderer=args.renderer, memory=args.memory)
+    config = TownConfig(method=args.method or "town", profile=args.profile, renderer=args.renderer, memory=args.memory,
+                        **({"capsule": args.capsule} if getattr(args, "capsule", None) else {}))  # fmt: skip
     root = Path(args.dataset)
     if not root.is_dir():
         raise UsageError(f"{root}: no such dataset folder")

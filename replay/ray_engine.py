@@ -35,6 +35,24 @@ WorkItem = Any
 Outcome = tuple[str, str, str, bool, str]
 # A task is retried this often when its worker process dies (Ray's system-failure retries).
 MAX_RETRIES = 3
+# How long `--address HOST:PORT` may take to accept a connection before the run is refused.
+PROBE_SECONDS = 5.0
+
+
+def probe_address(address: str) -> None:
+    """`UsageError` unless something accepts a TCP connection at a HOST:PORT (or ray://HOST:PORT) address within
+    `PROBE_SECONDS`: `ray.init` retries an address nothing answers at without end. "auto" is Ray's to resolve."""
+    import socket
+
+    host, _, port = address.removeprefix("ray://").rpartition(":")
+    if not host or not port.isdigit():
+        return  # "auto" (and anything else Ray resolves itself)
+    try:
+        with socket.create_connection((host.strip("[]"), int(port)), timeout=PROBE_SECONDS):
+            pass
+    except OSError as err:
+        raise UsageError(f"--address {address}: nothing answers there ({type(err).__name__}: {err}); start the "
+                         f"head with `ray start --head` or pass --address auto") from None
 
 
 def require_ray() -> Any:
@@ -107,6 +125,7 @@ def run_shards(config: EvalConfig, out: Path, shards: list[list[WorkItem]], done
         options: dict[str, Any] = {"include_dashboard": False, "log_to_driver": False,
                                    "runtime_env": {"env_vars": worker_environment()}}  # fmt: skip
         if address:
+            probe_address(address)  # `town eval` probes before its plan line; a library caller gets it here
             options["address"] = address
         else:
             options["num_cpus"] = workers or os.cpu_count() or 1

@@ -41,6 +41,15 @@ def stdout_closed() -> int:
     return EXIT_BROKEN_PIPE
 
 
+# Control characters but tab (a newline in a file name, a field value) printed escaped: an error stays one line.
+_ESCAPES = {code: repr(chr(code))[1:-1] for code in (*range(9), *range(10, 32), 127)}
+
+
+def one_line(message: object) -> str:
+    """`str(message)` with its control characters escaped (`\\n`, `\\x1b`, ...): always one line."""
+    return str(message).translate(_ESCAPES)
+
+
 def run_guarded(command: Callable[[argparse.Namespace], int], args: argparse.Namespace, prog: str) -> int:
     """Run a command, mapping the project's errors to one stderr line and an exit code, and a
     closed stdout (`| head`) to a quiet exit 141."""
@@ -51,8 +60,8 @@ def run_guarded(command: Callable[[argparse.Namespace], int], args: argparse.Nam
     except BrokenPipeError:
         return stdout_closed()
     except DataError as err:
-        print(f"{prog}: error: {err}", file=sys.stderr)
+        print(f"{prog}: error: {one_line(err)}", file=sys.stderr)
         return EXIT_DATA
     except UsageError as err:
-        print(f"{prog}: usage error: {err}", file=sys.stderr)
+        print(f"{prog}: usage error: {one_line(err)}", file=sys.stderr)
         return EXIT_USAGE

@@ -91,7 +91,8 @@ def loads_bounded(text: str | bytes, *, where: str, max_depth: int = MAX_JSON_DE
     Raises `JsonNestingError` (a `DataError`, whose message starts with `where`: a file, and its
     line) instead of ever letting `RecursionError` out, or `error(that JsonNestingError)` for a
     reader with an error type of its own (`lambda e: MemoryFileError(path, "<json>", e.problem)`).
-    `json.JSONDecodeError` for text that is not JSON propagates unchanged, for the caller to name.
+    `json.JSONDecodeError` for text that is not JSON propagates unchanged, for the caller to name (a
+    number Python refuses to convert is raised as one too).
     """
     depth = _too_deep(text, max_depth)
     try:
@@ -101,6 +102,12 @@ def loads_bounded(text: str | bytes, *, where: str, max_depth: int = MAX_JSON_DE
             return json.loads(text, **options)
         except RecursionError as err:  # a deep call stack at the caller: still bad data, not a crash
             raise JsonNestingError(where, json_depth(text), max_depth) from err
+        except ValueError as err:
+            if isinstance(err, json.JSONDecodeError):
+                raise
+            # Not a syntax error but a value Python will not convert (an integer of more than 4,300
+            # digits): raised as the JSONDecodeError every caller already names its file and field for.
+            raise json.JSONDecodeError(f"unreadable JSON: {err}", "", 0) from None
     except JsonNestingError as nesting:
         if error is None:
             raise

@@ -22,6 +22,7 @@ import os
 from collections import Counter
 from pathlib import Path
 
+from schema.errors import UsageError
 from schema.io import iter_trace
 from schema.outputs import OutputError, check_file_output, check_folder_output
 from schema.records import Route
@@ -63,12 +64,24 @@ def run_main_job(out_dir: Path, *, jobs: int | None = None, episodes_per_cell: i
 
     Without `force`, refuses (before the first stage) to run when one of its outputs exists."""
     from replay.evaluate import DEFAULT_METHODS, EvalConfig, format_summary, run_eval
+    from replay.policy.registry import build_policy
     from replay.replayer import replay_file
     from replay.sim.axes import CELL_AXES
     from replay.sim.tasks import SUITES
     from verifier.audit_report import write_report
 
-    jobs = jobs or min(2, os.cpu_count() or 1)
+    if jobs is None:
+        jobs = min(2, os.cpu_count() or 1)
+    if not 1 <= jobs <= 64:
+        raise UsageError(f"--jobs must be between 1 and 64, got {jobs}")
+    if not policies:
+        raise UsageError("--policies names no policy")
+    # Every option is checked before stage 1 writes anything: the configuration (suites, cells, episodes,
+    # policies) by building it, each policy by building it once, as `town eval` does.
+    config = EvalConfig(suites=SUITES, axes=CELL_AXES, episodes_per_cell=episodes_per_cell,
+                        methods=DEFAULT_METHODS, seed=seed, policies=policies)  # fmt: skip
+    for spec in config.panel:
+        build_policy(spec, renderer=config.renderer, image_size=config.image_size)
     check_demo_outputs(out_dir, force=force)
     for folder in (out_dir, out_dir / "libero"):
         try:
@@ -77,8 +90,6 @@ def run_main_job(out_dir: Path, *, jobs: int | None = None, episodes_per_cell: i
             raise OutputError(folder, f"cannot create: {err.strerror or err}") from err
     print("== 1/5 routing audit: the original LIBERO instructions")
     routing = run_routing_audit(out_dir / "libero", force=force)
-    config = EvalConfig(suites=SUITES, axes=CELL_AXES, episodes_per_cell=episodes_per_cell,
-                        methods=DEFAULT_METHODS, seed=seed, policies=policies)  # fmt: skip
     print(f"== 2/5 paired evaluation: {len(SUITES)} suites x {len(CELL_AXES)} cells x {episodes_per_cell} "
           f"episode(s) x {len(DEFAULT_METHODS)} methods x {len(config.panel)} policies ({', '.join(config.panel)}), "
           f"{jobs} worker(s)")  # fmt: skip

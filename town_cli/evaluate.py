@@ -8,7 +8,6 @@ then signs every trace `summary.json` names (`town_cli.keys.sign_traces`).
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
 
 from schema.cli_support import EXIT_OK
@@ -24,7 +23,7 @@ def summary_traces(out: Path) -> list[Path]:
     path = out / SUMMARY_NAME
     try:
         data = loads_bounded(path.read_text(encoding="utf-8"), where=str(path))
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
+    except (OSError, ValueError) as err:  # UnicodeDecodeError, JSONDecodeError, a number of over 4300 digits
         raise FileFieldError(str(path), "<json>", f"cannot read the evaluation's summary: {err}") from err
     names = data.get("traces") if isinstance(data, dict) else None
     if not isinstance(names, list) or not all(isinstance(n, str) and n and Path(n).name == n for n in names):

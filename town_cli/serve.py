@@ -64,6 +64,18 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     add_sign_option(p)
 
 
+def _port_ok(url: str) -> bool:
+    """Whether the URL's host is named and its port, if given, is one a connection can use (1 to 65535)."""
+    from urllib.parse import urlsplit
+
+    parts = urlsplit(url)
+    try:
+        port = parts.port  # ValueError for a port that is not a number from 0 to 65535
+    except ValueError:
+        return False
+    return bool(parts.hostname) and port != 0
+
+
 def _policy_option(policy_id: str | None, sha256: str | None) -> PolicyInfo | None:
     from schema.records import PolicyInfo
 
@@ -112,8 +124,9 @@ def run(args: argparse.Namespace) -> int:
     from town_cli.serve_trace import ServeRecorder
     from town_core.interface import TownInterface
 
-    if not _URL.match(args.upstream):
-        raise UsageError(f"--upstream {args.upstream!r}: expected ws://HOST:PORT or wss://HOST:PORT")
+    if not _URL.match(args.upstream) or not _port_ok(args.upstream):
+        raise UsageError(f"--upstream {args.upstream!r}: expected ws://HOST:PORT or wss://HOST:PORT"
+                         " (a port from 1 to 65535)")  # fmt: skip
     if not 0 <= args.port <= 65535:
         raise UsageError(f"--port must be between 0 and 65535, got {args.port}")
     if not args.upstream_timeout > 0:

@@ -26,6 +26,8 @@ def run(args: argparse.Namespace) -> int:
     from schema.recover import recover_trace
 
     src = Path(args.file)
+    if src.is_dir():
+        raise UsageError(f"{src}: is a folder, expected a trace file")
     if not src.is_file():
         raise UsageError(f"{src}: no such file")
     out = Path(args.out) if args.out else src.with_suffix(".recovered.mcap")

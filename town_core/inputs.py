@@ -63,6 +63,8 @@ def _jsonl_record(path: str, line: int, raw: str) -> RouteInput:
         obj = loads_bounded(raw, where=path, error=lambda e: InputRecordError(path, line, "<json>", e.problem))
     except json.JSONDecodeError as err:
         raise InputRecordError(path, line, "<json>", f"not valid JSON ({err.msg} at column {err.colno})") from err
+    except ValueError as err:  # a number of more than 4300 digits: Python refuses to convert it
+        raise InputRecordError(path, line, "<json>", f"unreadable JSON: {str(err).split(';')[0]}") from err
     if not isinstance(obj, dict):
         raise InputRecordError(path, line, "<json>", f"expected an object, found {type(obj).__name__}")
     if "instruction" not in obj:

@@ -93,6 +93,8 @@ def parse_memory(text: str, source: str) -> Memory:
         raw = loads_bounded(text, where=source, error=lambda e: MemoryFileError(source, "<json>", e.problem))
     except json.JSONDecodeError as err:
         raise MemoryFileError(source, "<json>", f"not valid JSON at line {err.lineno} column {err.colno}") from err
+    except ValueError as err:  # a number of more than 4300 digits: Python refuses to convert it
+        raise MemoryFileError(source, "<json>", f"unreadable JSON: {str(err).split(';')[0]}") from err
     try:
         parsed = MemoryFile.model_validate(raw)
     except ValidationError as err:

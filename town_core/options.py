@@ -48,13 +48,18 @@ def add_threads_argument(p: argparse.ArgumentParser) -> None:
     )
 
 
+# More threads than this only oversubscribe any machine; tens of thousands make thread creation fail inside
+# the tokenizer's thread pool, which aborts the process (a Rust panic, no Python error to report).
+MAX_THREADS = 256
+
+
 def _positive_int(text: str) -> int:
     try:
         value = int(text)
     except ValueError:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {value}")
+        raise argparse.ArgumentTypeError(f"expected an integer >= 1 and at most {MAX_THREADS}, got {text!r}") from None
+    if not 1 <= value <= MAX_THREADS:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 1 and at most {MAX_THREADS}, got {value}")
     return value
 
 

@@ -441,8 +441,12 @@ def connect(source: Source, *, progress: bool = False, jobs: int = 1,
 
 def run_query(con: duckdb.DuckDBPyConnection, sql: str) -> tuple[list[str], list[Row]]:
     """Run `sql` on `con`: (column names, rows); a query DuckDB refuses raises `SqlError` (one line)."""
+    if not sql.strip().strip(";").strip():
+        raise SqlError("no SQL statement to run")
     try:
         cursor = con.execute(sql)
+        if cursor is None:  # only comments: DuckDB ran nothing
+            raise SqlError("no SQL statement to run")
         if cursor.description is None:
             return [], []
         return [d[0] for d in cursor.description], cursor.fetchall()

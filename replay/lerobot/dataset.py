@@ -68,6 +68,8 @@ def _read_json(path: Path) -> Any:
         return loads_bounded(text, where=str(path), error=lambda e: DatasetError(e.where, "<json>", e.problem))
     except json.JSONDecodeError as err:
         raise DatasetError(str(path), "<json>", f"not valid JSON at line {err.lineno} column {err.colno}") from err
+    except ValueError as err:  # a number of more than 4300 digits: Python refuses to convert it
+        raise DatasetError(str(path), "<json>", f"unreadable JSON: {str(err).split(';')[0]}") from err
 
 
 def _names(path: Path, field: str, value: object, width: int) -> tuple[str, ...]:

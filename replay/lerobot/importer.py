@@ -30,6 +30,7 @@ replayed pose (`world` -> `ee_replayed`): the commands replayed on the model fro
 
 from __future__ import annotations
 
+import os
 import re
 import sys
 import uuid
@@ -50,7 +51,7 @@ from schema.constants import TOPIC_FOXGLOVE_ROUTE_LOG
 from schema.errors import DataError, TraceError, UsageError
 from schema.foxglove import FoxgloveMessage, route_log, time_of_ns
 from schema.hashing import sha256_bytes, sha256_text
-from schema.outputs import check_file_output, publish
+from schema.outputs import OutputError, check_file_output, publish
 from schema.reader import iter_trace
 from schema.records import Episode, PolicyInfo, Route, RunHeader, Step
 from schema.writer import TraceWriter
@@ -246,7 +247,11 @@ def _language_ids(episode: LoggedEpisode) -> list[str]:
 
 def _check_output(out: Path, force: bool, inputs: tuple[Path | None, ...]) -> None:
     """`out` may be written: not a folder, absent unless `force`, in an existing folder, not an input
-    (`schema.outputs.check_file_output`)."""
+    (`schema.outputs.check_file_output`), and not inside the dataset folder `inputs[0]` (whose files
+    are all inputs: `--force` would replace one, e.g. its meta/info.json)."""
+    root = inputs[0]
+    if root is not None and os.path.realpath(out).startswith(os.path.realpath(root).rstrip(os.sep) + os.sep):
+        raise OutputError(out, f"lies inside the dataset folder {root}; an output never replaces an input")
     check_file_output(out, force=force, inputs=inputs)
 
 

@@ -61,6 +61,8 @@ def _jsonl(path: Path) -> list[tuple[int, dict[str, Any]]]:
                                   error=lambda e: DatasetError(e.where, "<json>", e.problem))  # fmt: skip
         except json.JSONDecodeError as err:
             raise DatasetError(f"{path}:{number}", "<json>", f"not valid JSON at column {err.colno}") from err
+        except ValueError as err:  # a number of more than 4300 digits: Python refuses to convert it
+            raise DatasetError(f"{path}:{number}", "<json>", f"unreadable JSON: {str(err).split(';')[0]}") from err
         if not isinstance(value, dict):
             raise DatasetError(f"{path}:{number}", "<json>", f"expected an object, found {short_repr(value)}")
         entries.append((number, value))

@@ -63,6 +63,12 @@ def _check_endpoint(url: str, timeout: float) -> None:
     parts = urlsplit(url)
     if parts.scheme not in ("http", "https") or not parts.netloc:
         raise UsageError(f"--endpoint: expected an http:// or https:// URL, got {url!r}")
+    try:
+        port = parts.port  # ValueError for a port that is not a number from 0 to 65535
+    except ValueError:
+        port = -1
+    if not parts.hostname or port == -1 or port == 0:
+        raise UsageError(f"--endpoint: expected http://HOST[:PORT]/PATH with a port from 1 to 65535, got {url!r}")
     if not timeout > 0:
         raise UsageError(f"--timeout must be a positive number of seconds, got {timeout}")
 
