@@ -185,21 +185,21 @@ def write_files(templates_path: Path, files: list[dict[str, Any]]) -> dict[str, 
     for spec in files:
         config = templates[f"{spec['method']}/{spec['profile']}"]
         routes = [Route.model_validate(r) for r in config["routes"]]
-        # Copies of the 130 resolved routes under new ids: the verifier checks only that the ids are unique.
-        header = RunHeader.model_validate(config["header"]).model_copy(update={"routes_copied": True})
+        # Copies of the 130 resolved routes, numbered as the interface numbers its own (`<run id>-<n>`).
+        header = RunHeader.model_validate(config["header"])
         target = Path(spec["path"])
         part = target.with_suffix(".part")
         part.unlink(missing_ok=True)  # a killed run's leftover: the trace writer refuses to overwrite
         if spec["kind"] == "routes":
-            header = header.model_copy(update={"shard": spec["shard"]})
+            header = header.model_copy(update={"shard": spec["shard"], "first_route": spec["start"] + 1})
             with TraceWriter(part, header, flush_every=FLUSH_EVERY) as writer:
                 for i in range(spec["start"], spec["stop"]):
                     base = routes[i % len(routes)]
-                    writer.write(base.model_copy(update={"route_id": f"{header.run_id}-{i:07d}",
+                    writer.write(base.model_copy(update={"route_id": f"{header.run_id}-{i + 1:06d}",
                                                          "input_id": f"{base.input_id}#{i:07d}"}))  # fmt: skip
         else:
             run_id = f"bench-episodes-{spec['method']}"
-            header = header.model_copy(update={"run_id": run_id, "policy": policy})
+            header = header.model_copy(update={"run_id": run_id, "route_prefix": run_id, "policy": policy})
             by_suite = {s: [r for r in routes if (r.input_id or "").startswith(s + "/")] for s in SUITES}
             n = 0
             with TraceWriter(part, header, flush_every=FLUSH_EVERY) as writer:
@@ -208,7 +208,7 @@ def write_files(templates_path: Path, files: list[dict[str, Any]]) -> dict[str, 
                         for k in range(spec["states_per_cell"]):
                             # Every arm draws the same task for a cell's k-th initial state.
                             base = by_suite[suite][k % len(by_suite[suite])]
-                            stamp = {"route_id": f"{run_id}-{n:07d}", "input_id": f"{base.input_id}#{n:07d}"}
+                            stamp = {"route_id": f"{run_id}-{n + 1:06d}", "input_id": f"{base.input_id}#{n:07d}"}
                             route = writer.write(base.model_copy(update=stamp))
                             rng = random.Random(f"{spec['method']}/{suite}/{axis}/{k}")
                             episode_id = f"{run_id}-ep-{n:07d}"

@@ -1,7 +1,7 @@
 """Verifier throughput and peak memory on a 100,000-route trace set, against a plain jsonschema baseline.
 
     python bench/verify_throughput.py [--routes 100000] [--shards 4] [--paper-routes 20000] [--repeat 3]
-        [--baseline-repeat 1]
+        [--baseline-repeat 1] [--before DIR]
         [--out bench/out/verify_throughput.json] [--cache-dir bench/out/verify_throughput] [--regenerate]
 
 Trace set: the 130 embedded LIBERO instructions are resolved once with a real `TownInterface`
@@ -10,17 +10,21 @@ again and again, with unique route and input ids, by the real `TraceWriter` (`fl
 A file has one run header, so strict and paper routes never share a file: every strict
 measurement uses the same `--routes` strict routes (strict alone authorizes 37 of the 130 and
 rejects 93), and one extra file of `--paper-routes` paper routes shows the cost of the paper
-profile, whose W1 findings are warnings. The files are generated in a subprocess, cached under
-`--cache-dir` and reused while the parameters, the package version and the sources of `schema/`
-and `town_core/` (code and embedded data) are unchanged.
+profile, whose W1 findings are warnings. One more file holds `--routes` strict routes that are all
+distinct (each copy's `label` is its own, which the always_on gate ignores): the verifier memoises
+a route's findings by the bytes its checks read, and on this file the memo never hits. The files
+are generated in a subprocess, cached under `--cache-dir` and reused while the parameters, the
+package version and the sources of `schema/` and `town_core/` (code and embedded data) are unchanged.
 
 Measurements, each in a fresh subprocess that reports its `ru_maxrss` (and, with worker
 processes, `RUSAGE_CHILDREN`): (a) `verifier.scan.check_file` on one file holding every route;
 (b) `verifier.cli.check_paths` (what `town-verify` runs) over the shards, `--jobs 1` and 2;
 (c) a baseline: the same routes as JSON lines, each `json.loads`-ed and validated with
 `jsonschema.Draft202012Validator(record_json_schema("route"))`; and `check_file` on files of
-10k, 50k and all routes, to show that peak memory does not grow with the routes. Prints a table
-and writes the figures as JSON; progress goes to stderr.
+10k, 50k and all routes, to show that peak memory does not grow with the routes. With `--before DIR`
+(a tree of the code before a change, e.g. `git archive HEAD | tar -x -C DIR`), (a) and the distinct
+file are also measured with that code, interleaved with the rest, and the ratios to it reported.
+Prints a table and writes the figures as JSON; progress goes to stderr.
 """
 
 from __future__ import annotations
@@ -52,7 +56,7 @@ FLUSH_EVERY = 100
 # Extra files for the memory-versus-routes series (the full --routes file is the last point).
 MEMORY_SIZES = (10_000, 50_000)
 # Bump when the generated files change for a reason the cache key cannot see.
-GENERATOR_VERSION = 1
+GENERATOR_VERSION = 2
 PROGRESS_EVERY = 20_000
 MIB = 1024  # ru_maxrss is in KiB on Linux
 NOTES = (
@@ -174,13 +178,22 @@ def _worker_jsonschema(path: str) -> dict[str, Any]:
     }
 
 
-def in_subprocess(spec: dict[str, Any]) -> dict[str, Any]:
-    """`worker(spec)` in a fresh interpreter (stderr passes through); what it printed last, as JSON."""
+def in_subprocess(spec: dict[str, Any], tree: Path | None = None) -> dict[str, Any]:
+    """`worker(spec)` in a fresh interpreter (stderr passes through); what it printed last, as JSON.
+
+    With `tree`, the worker is that tree's own copy of this script, importing that tree's code first.
+    """
+    script, env = Path(__file__).resolve(), None
+    if tree is not None:
+        script = tree / "bench" / "verify_throughput.py"
+        env = {**os.environ, "PYTHONPATH": str(tree)}
     done = subprocess.run(
-        [sys.executable, str(Path(__file__).resolve()), "--worker", json.dumps(spec)],
+        [sys.executable, str(script), "--worker", json.dumps(spec)],
         stdout=subprocess.PIPE,
         text=True,
         check=True,
+        env=env,
+        cwd=tree,
     )
     result: dict[str, Any] = json.loads(done.stdout.strip().splitlines()[-1])
     return result
@@ -191,7 +204,8 @@ def measure(spec: dict[str, Any]) -> dict[str, Any]:
     load = os.getloadavg()[0]
     parent = _maxrss()[0]
     start = time.perf_counter()
-    result = in_subprocess(spec)
+    tree = spec.get("tree")
+    result = in_subprocess({k: v for k, v in spec.items() if k != "tree"}, Path(tree) if tree else None)
     result["process_seconds"] = time.perf_counter() - start
     result["parent_peak_rss_kib"] = parent
     result["routes_per_second"] = result["routes"] / result["seconds"]
@@ -211,6 +225,7 @@ def cache_key(args: argparse.Namespace) -> dict[str, Any]:
         "routes": args.routes,
         "shards": args.shards,
         "paper_routes": args.paper_routes,
+        "distinct": True,
         "memory_sizes": memory_sizes(args.routes),
         "flush_every": FLUSH_EVERY,
         "town": version(DISTRIBUTION),
@@ -231,11 +246,13 @@ def file_names(args: argparse.Namespace) -> dict[str, Any]:
         "shards": [f"strict-shard-{k}-of-{args.shards}.mcap" for k in range(args.shards)],
         "memory": {str(n): f"strict-{n}.mcap" for n in memory_sizes(args.routes)[:-1]},
         "paper": f"paper-{args.paper_routes}.mcap",
+        "distinct": f"strict-distinct-{args.routes}.mcap",
     }
 
 
 def _all_files(names: dict[str, Any]) -> list[str]:
-    return [names["all"], names["jsonl"], *names["shards"], *names["memory"].values(), names["paper"]]
+    return [names["all"], names["jsonl"], *names["shards"], *names["memory"].values(), names["paper"],
+            names["distinct"]]  # fmt: skip
 
 
 def load_cache(cache: Path, key: dict[str, Any], names: dict[str, Any]) -> dict[str, Any] | None:
@@ -267,7 +284,7 @@ def generate(cache: Path, key: dict[str, Any], names: dict[str, Any], n_routes: 
     cache.mkdir(parents=True, exist_ok=True)
     (cache / "cache.json").unlink(missing_ok=True)
     # The trace writer refuses to overwrite a file: clear the traces an earlier (or killed) run left.
-    for name in (names["all"], *names["shards"], *names["memory"].values(), names["paper"]):
+    for name in (names["all"], *names["shards"], *names["memory"].values(), names["paper"], names["distinct"]):
         (cache / name).unlink(missing_ok=True)
     started = time.perf_counter()
     print("verify_throughput: resolving the 130 LIBERO instructions (strict, paper)", file=sys.stderr)
@@ -277,14 +294,14 @@ def generate(cache: Path, key: dict[str, Any], names: dict[str, Any], n_routes: 
     runs = {}
     for name, interface in (("strict", strict), ("paper", paper)):
         routes = [interface.resolve(t.instruction, input_id=f"{t.suite}/{t.task}").route for t in tasks]
-        # The files hold copies of these routes under new ids: the verifier checks only that the ids are unique.
-        runs[name] = (interface.header.model_copy(update={"routes_copied": True}), routes)
+        # The files hold copies of these routes, numbered as the interface numbers its own (`<run id>-<n>`).
+        runs[name] = (interface.header, routes)
     resolve_seconds = time.perf_counter() - started
-    total = 2 * n_routes + sum(memory_sizes(n_routes)[:-1]) + n_paper
+    total = 3 * n_routes + sum(memory_sizes(n_routes)[:-1]) + n_paper
 
     def copy(routes: Sequence[Any], run_id: str, i: int) -> Any:
         base = routes[i % len(routes)]
-        return base.model_copy(update={"route_id": f"{run_id}-{i:07d}", "input_id": f"{base.input_id}#{i:07d}"})
+        return base.model_copy(update={"route_id": f"{run_id}-{i + 1:06d}", "input_id": f"{base.input_id}#{i:07d}"})
 
     write_started = time.perf_counter()
     header, routes = runs["strict"]
@@ -299,7 +316,7 @@ def generate(cache: Path, key: dict[str, Any], names: dict[str, Any], n_routes: 
                 bar.update()
         bounds = [n_routes * k // n_shards for k in range(n_shards + 1)]
         for k, name in enumerate(names["shards"]):
-            shard_header = header.model_copy(update={"shard": k})
+            shard_header = header.model_copy(update={"shard": k, "first_route": bounds[k] + 1})
             with TraceWriter(cache / name, shard_header, flush_every=FLUSH_EVERY) as writer:
                 for i in range(bounds[k], bounds[k + 1]):
                     writer.write(copy(routes, header.run_id, i))
@@ -309,6 +326,12 @@ def generate(cache: Path, key: dict[str, Any], names: dict[str, Any], n_routes: 
                 for i in range(int(count)):
                     writer.write(copy(routes, header.run_id, i))
                     bar.update()
+        # Every route distinct in its checked bytes (its own label, which the always_on gate ignores).
+        assert header.admission.gate == "always_on"
+        with TraceWriter(cache / names["distinct"], header, flush_every=FLUSH_EVERY) as writer:
+            for i in range(n_routes):
+                writer.write(copy(routes, header.run_id, i).model_copy(update={"label": f"distinct-{i:07d}"}))
+                bar.update()
         paper_header, paper_routes = runs["paper"]
         with TraceWriter(cache / names["paper"], paper_header, flush_every=FLUSH_EVERY) as writer:
             for i in range(n_paper):
@@ -400,7 +423,7 @@ def print_table(report: dict[str, Any]) -> None:
     print(
         f"  one file {mb[names['all']]:.1f} MB, {len(names['shards'])} shards {shard_mb:.1f} MB, JSON lines"
         f" {mb[names['jsonl']]:.1f} MB; paper file: {protocol['paper_routes']:,} routes ({paper}),"
-        f" {mb[names['paper']]:.1f} MB; {made}"
+        f" {mb[names['paper']]:.1f} MB; every route distinct: {mb[names['distinct']]:.1f} MB; {made}"
     )
     print(
         f"\n{'measurement':<42}{'routes':>9}{'runs':>5}{'seconds':>8}{'cpu s':>7}{'routes/s':>9}{'min-max':>14}"
@@ -449,6 +472,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", type=Path, default=Path("bench/out/verify_throughput.json"))
     parser.add_argument("--cache-dir", type=Path, default=Path("bench/out/verify_throughput"))
     parser.add_argument("--regenerate", action="store_true", help="rewrite the trace set even if it is cached")
+    parser.add_argument("--before", type=Path, help="a tree of the code before a change, measured beside it")
     parser.add_argument("--worker", help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     if args.worker is not None:
@@ -475,10 +499,22 @@ def main(argv: list[str] | None = None) -> int:
 
     shards = [str(cache / s) for s in names["shards"]]
     sizes = memory_sizes(args.routes)
+    one_file = {"kind": "check_file", "paths": [str(cache / names["all"])]}
+    distinct = {"kind": "check_file", "paths": [str(cache / names["distinct"])]}
+    before = str(args.before.resolve()) if args.before else None
     timed = [
-        ("(a) check_file, one file, 1 process", {"kind": "check_file", "paths": [str(cache / names["all"])]}),
+        ("(a) check_file, one file, 1 process", one_file),
+        ("(a') check_file, every route distinct", distinct),
         (f"(b) check_paths, {args.shards} shards, --jobs 1", {"kind": "check_paths", "paths": shards, "jobs": 1}),
         (f"(b) check_paths, {args.shards} shards, --jobs 2", {"kind": "check_paths", "paths": shards, "jobs": 2}),
+        *(
+            [
+                ("(a) before the change", {**one_file, "tree": before}),
+                ("(a') before the change", {**distinct, "tree": before}),
+            ]
+            if before
+            else []
+        ),  # fmt: skip
         ("(c) baseline: JSON lines + jsonschema", {"kind": "jsonschema", "path": str(cache / names["jsonl"])}),
     ]
     once = [
@@ -494,7 +530,7 @@ def main(argv: list[str] | None = None) -> int:
             for n in sizes[:-1]
         ],
     ]
-    verifier, baseline = timed[:3], timed[3]
+    verifier, baseline = timed[:-1], timed[-1]
     step = [0, args.repeat * len(verifier) + args.baseline_repeat + len(once)]
     # Rounds interleave (a), (b) --jobs 1 and --jobs 2, so that a change in machine load hits each alike.
     runs: dict[str, list[dict[str, Any]]] = {label: [] for label, _ in timed}
@@ -506,7 +542,16 @@ def main(argv: list[str] | None = None) -> int:
     paper, *memory_rows = [summary(label, [run_once(label, spec, step)]) for label, spec in once]
     rows.append(paper)
     memory_rows.append({**rows[0], "label": f"memory: check_file, {args.routes:,} routes (= (a))"})
-    a, b1, b2, c = (row["routes_per_second_median"] for row in rows[:4])
+    rate = {row["label"]: row["routes_per_second_median"] for row in rows}
+    a, a_distinct = rate["(a) check_file, one file, 1 process"], rate["(a') check_file, every route distinct"]
+    b1 = rate[f"(b) check_paths, {args.shards} shards, --jobs 1"]
+    b2 = rate[f"(b) check_paths, {args.shards} shards, --jobs 2"]
+    c = rate["(c) baseline: JSON lines + jsonschema"]
+    before_ratios = (
+        {"(a) / (a) before the change": a / rate["(a) before the change"],
+         "(a') / (a') before the change": a_distinct / rate["(a') before the change"]}
+        if before else {}
+    )  # fmt: skip
     machine["loadavg_at_end"] = list(os.getloadavg())
     report: dict[str, Any] = {
         "protocol": {
@@ -517,6 +562,7 @@ def main(argv: list[str] | None = None) -> int:
             "baseline_repeat": args.baseline_repeat,
             "flush_every": FLUSH_EVERY,
             "cached_trace_set": cached,
+            "before_tree": before,
             "generation_seconds": round(generation_seconds, 1),
         },
         "machine": machine,
@@ -526,10 +572,12 @@ def main(argv: list[str] | None = None) -> int:
         "memory_vs_routes": memory_rows,
         "ratios": {
             "(a) check_file / (c) baseline": a / c,
+            "(a') every route distinct / (c) baseline": a_distinct / c,
             "(b) --jobs 1 / (c) baseline": b1 / c,
             "(b) --jobs 2 / (c) baseline": b2 / c,
             "(b) --jobs 2 / --jobs 1": b2 / b1,
             "paper check_file / strict check_file (a)": paper["routes_per_second_median"] / a,
+            **before_ratios,
         },
         "wall_seconds": round(time.perf_counter() - started, 1),
     }

@@ -52,6 +52,8 @@ _PREFIX = 9
 _FOOTER_CONTENT = 20
 _FOOTER_RECORD = _PREFIX + _FOOTER_CONTENT
 MIB = 1 << 20
+# A message record's fixed fields: channel id, sequence, log time, publish time.
+_MESSAGE_FIELDS = struct.Struct("<HIQQ")
 
 
 @dataclass(frozen=True)
@@ -118,6 +120,20 @@ class _ChunkSeen:
     # channel id -> file offset of the message index record after the chunk.
     index_offsets: dict[int, int] = field(default_factory=dict)
     index_length: int = 0
+    # channel id -> (messages, first log_time, last log_time): `messages` once the walk is past the chunk.
+    totals: dict[int, tuple[int, int, int]] = field(default_factory=dict)
+
+    def compact(self) -> None:
+        """Keep only what the summary checks read (messages and times per channel) once no message index
+        can refer to the chunk any more (a later chunk began): the walk holds one chunk's list at a time."""
+        for channel_id, listed in self.messages.items():
+            times = [t for t, _ in listed]
+            self.totals[channel_id] = (len(listed), min(times), max(times))
+        self.messages = {}
+
+    def channels(self) -> set[int]:
+        """The channels with messages in the chunk."""
+        return set(self.messages) | set(self.totals)
 
 
 class _Cursor:
@@ -345,7 +361,10 @@ class Container:
         if length > self.limits.max_message_bytes:
             raise self._error(offset, f"message of {length} bytes exceeds the limit of "
                               f"{self.limits.max_message_bytes} (--max-message-bytes)")  # fmt: skip
-        data = bytes(cur.raw(length))
+        return self._new_message(offset, channel_id, sequence, log_time, publish_time, bytes(cur.raw(length)), chunk)
+
+    def _new_message(self, offset: int, channel_id: int, sequence: int, log_time: int, publish_time: int,
+                     data: bytes, chunk: _ChunkSeen | None) -> ContainerMessage:  # fmt: skip
         channel = self.channels.get(channel_id)
         if channel is None:
             raise self._error(f"record {self.count} (seq {sequence})",
@@ -379,9 +398,11 @@ class Container:
         if crc != 0 and zlib.crc32(data) != crc:
             raise self._error(offset, f"corrupted chunk: CRC {zlib.crc32(data):#010x}, the chunk records {crc:#010x}")
         seen = _ChunkSeen(offset, end - offset, start_time, end_time, compression, records_length, uncompressed_size)
+        if self._chunks:
+            self._chunks[-1].compact()  # message indexes name the latest chunk only
         self._chunks.append(seen)
         inner = memoryview(data)
-        at = 0
+        at, max_message = 0, self.limits.max_message_bytes
         while at < len(data):
             if at + _PREFIX > len(data):
                 raise self._error(offset, "corrupted chunk: a record is cut short inside the chunk")
@@ -390,6 +411,24 @@ class Container:
             rec_end = at + _PREFIX + length
             if rec_end > len(data):
                 raise self._error(offset, "corrupted chunk: a record runs past the end of the chunk")
+            if opcode == MESSAGE and length >= _MESSAGE_FIELDS.size:
+                # The common record, read without a cursor: its fixed fields at once, its data a slice.
+                channel_id, sequence, log_time, publish_time = _MESSAGE_FIELDS.unpack_from(data, at + _PREFIX)
+                if length - _MESSAGE_FIELDS.size > max_message:
+                    raise self._error(offset, f"message of {length - _MESSAGE_FIELDS.size} bytes exceeds the limit "
+                                      f"of {max_message} (--max-message-bytes)")  # fmt: skip
+                body = data[at + _PREFIX + _MESSAGE_FIELDS.size : rec_end]
+                message = self._new_message(offset, channel_id, sequence, log_time, publish_time, body, seen)
+                by_channel = seen.messages.get(channel_id)
+                if by_channel is None:
+                    by_channel = seen.messages[channel_id] = []
+                by_channel.append((log_time, at))
+                if not start_time <= log_time <= end_time:
+                    self._finding(f"byte {offset}: message {message.position} log_time {log_time} is "
+                                  f"outside its chunk's range [{start_time}, {end_time}]")  # fmt: skip
+                yield message
+                at = rec_end
+                continue
             name = OPCODE_NAMES.get(opcode, f"opcode {opcode:#04x}")
             rcur = _Cursor(inner, at + _PREFIX, rec_end, f"{name} in the chunk at byte {offset}")
             if opcode == SCHEMA:
@@ -462,7 +501,7 @@ class Container:
                                   f"{crc}, calculated: {actual}")  # fmt: skip
         for chunk in self._chunks:
             # Every channel with messages in a chunk needs its index, or seeking readers miss them.
-            missing = sorted(set(chunk.messages) - set(chunk.index_offsets))
+            missing = sorted(chunk.channels() - set(chunk.index_offsets))
             if missing:
                 self._finding(f"byte {chunk.offset}: the chunk has no message index for channel(s) {missing}")
 
@@ -575,13 +614,17 @@ class Container:
         if statistics is None:
             self._finding("summary: no Statistics record; the writer always writes one")
             return
-        times = [t for c in self._chunks for msgs in c.messages.values() for t, _ in msgs]
         counted: dict[int, int] = {}
+        first: list[int] = []
+        last: list[int] = []
         for chunk in self._chunks:
-            for channel_id, msgs in chunk.messages.items():
-                counted[channel_id] = counted.get(channel_id, 0) + len(msgs)
+            chunk.compact()
+            for channel_id, (n, lo, hi) in chunk.totals.items():
+                counted[channel_id] = counted.get(channel_id, 0) + n
+                first.append(lo)
+                last.append(hi)
         expected = (self.count, len(self.schemas), len(self.channels), 0, 0, len(self._chunks),
-                    min(times, default=0), max(times, default=0))  # fmt: skip
+                    min(first, default=0), max(last, default=0))  # fmt: skip
         names = ("message_count", "schema_count", "channel_count", "attachment_count", "metadata_count",
                  "chunk_count", "message_start_time", "message_end_time")  # fmt: skip
         for name, logged, actual in zip(names, statistics, expected, strict=True):

@@ -6,12 +6,12 @@
 from __future__ import annotations
 
 import math
-from typing import Annotated, Literal
+from typing import Literal
 
 from pydantic import Field, model_validator
 
 from schema.constants import KIND_EPISODE, KIND_STEP
-from schema.record_types import Parameter, Scalar, Sha256, _Record
+from schema.record_types import Dimension, Int64, Parameter, Scalar, Sha256, SignedInt64, _Record
 
 
 class Step(_Record):
@@ -24,13 +24,13 @@ class Step(_Record):
 
     kind: Literal["step"] = KIND_STEP
     """Record kind tag."""
-    seq: int = Field(default=0, ge=0)
+    seq: Int64 = Field(default=0, ge=0)
     """Position in the file, stamped by the writer."""
     episode_id: str
     """Episode the step belongs to."""
     route_id: str
     """Route whose resolved prompt the episode ran under."""
-    t: int = Field(ge=0)
+    t: Int64 = Field(ge=0)
     """0-based index of the step within its episode."""
     prompt_sha256: Sha256
     """SHA-256 of the UTF-8 bytes of the prompt the policy received at this step."""
@@ -38,7 +38,7 @@ class Step(_Record):
     """The action the policy returned: one action, or an action chunk's values in row-major order (see
     `action_shape`)."""
     # Left out of the message when None, so that a 1-D action's step is written as before schema 1.4.
-    action_shape: tuple[Annotated[int, Field(ge=0)], ...] | None = Field(default=None, exclude_if=lambda v: v is None)
+    action_shape: tuple[Dimension, ...] | None = Field(default=None, exclude_if=lambda v: v is None)
     """Shape of an action chunk, e.g. (H, D) for H actions of D values as openpi and LeRobot policies return
     them; the product of its dimensions is the length of `action` (schema 1.4). None (left out of the message):
     `action` is one 1-D action, as in every older trace."""
@@ -77,7 +77,7 @@ class Episode(_Record):
 
     kind: Literal["episode"] = KIND_EPISODE
     """Record kind tag."""
-    seq: int = Field(default=0, ge=0)
+    seq: Int64 = Field(default=0, ge=0)
     """Position in the file, stamped by the writer."""
     episode_id: str
     """Id of the episode, unique within the run."""
@@ -93,7 +93,7 @@ class Episode(_Record):
     """Benchmark perturbation axis, if any."""
     cell: str | None = None
     """Benchmark cell, if any."""
-    seed: int | None = None
+    seed: SignedInt64 | None = None
     """Seed of the episode's initial state, if any."""
     initial_state_sha256: Sha256 | None = None
     """SHA-256 of the initial state, if the backend exposes it."""
@@ -106,7 +106,7 @@ class Episode(_Record):
     route_origin: Literal["recorded", "re_resolved"] | None = None
     """Imported episodes: "recorded" when the route comes from the deployed gate's route trace,
     "re_resolved" when the importer resolved it again with the frozen configuration."""
-    steps: int = Field(ge=0)
+    steps: Int64 = Field(ge=0)
     """Number of control steps executed."""
     success: bool | None = None
     """Whether the task succeeded; None when not judged."""

@@ -18,7 +18,7 @@ import functools
 import json
 from typing import Annotated, Any
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from schema.constants import FOXGLOVE_SCHEMAS
 from schema.hashing import sha256_json
@@ -43,6 +43,8 @@ __all__ = [
     "time_of_ns",
 ]
 
+# The image formats a camera frame may carry, and the bytes each starts with (WebP: "RIFF", a size, "WEBP").
+IMAGE_MAGIC = {"png": b"\x89PNG\r\n\x1a\n", "jpeg": b"\xff\xd8\xff", "webp": b"RIFF"}
 # foxglove.Log levels.
 LOG_INFO, LOG_WARNING = 2, 3
 _CONFIG = ConfigDict(frozen=True, extra="forbid", use_attribute_docstrings=True, allow_inf_nan=False)
@@ -99,6 +101,17 @@ class CompressedImage(BaseModel):
         except (binascii.Error, ValueError) as exc:
             raise ValueError(f"not base64: {exc}") from exc
         return value
+
+    @model_validator(mode="after")
+    def _an_image(self) -> CompressedImage:
+        # A validator, not an enum: the embedded JSON Schema (and so every older trace's digest) stays as it was.
+        magic = IMAGE_MAGIC.get(self.format)
+        if magic is None:
+            raise ValueError(f"format {self.format!r} is not an image format ({', '.join(IMAGE_MAGIC)})")
+        head = base64.b64decode(self.data[:24])
+        if not (head.startswith(magic) and (self.format != "webp" or head[8:12] == b"WEBP")):
+            raise ValueError(f"data does not start with the {self.format} signature: not a {self.format} image")
+        return self
 
 
 class FrameTransform(BaseModel):

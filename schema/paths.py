@@ -23,6 +23,8 @@ def trace_files(paths: Sequence[str]) -> list[Path]:
             found += sorted(p for p in path.rglob(TRACE_GLOB) if p.is_file() and not is_partial(p.relative_to(path)))
         elif path.is_file():
             found.append(path)
+        elif path.exists():
+            raise UsageError(f"{raw}: not a regular file (a FIFO, socket or device); a trace is a file")
         else:
             raise UsageError(f"{raw}: no such file or folder")
     if not found:

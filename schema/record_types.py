@@ -5,10 +5,35 @@
 
 from __future__ import annotations
 
-from typing import Annotated, Literal
+from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from annotated_types import Ge, Le
+from pydantic import BaseModel, BeforeValidator, ConfigDict, Field
 
+
+def _not_a_boolean(value: Any) -> Any:
+    """Refuse `true`/`false` where an integer is due: Python's bool is an int, JSON Schema's boolean is not."""
+    if isinstance(value, bool):
+        raise ValueError("Input should be a valid integer, not a boolean")
+    return value
+
+
+# An integer field refuses booleans, as the embedded JSON Schema does (`Literal[0, 1]` and lax mode accept them).
+NotBoolean = BeforeValidator(_not_a_boolean)
+# The ranges of the audit database's columns (`verifier/db_schema.py`: INTEGER, BIGINT), so that a record that
+# validates always loads in `town sql`.
+INT32_MAX = 2**31 - 1
+INT64_MAX = 2**63 - 1
+# Upper bounds only: the fields' own lower bounds (`Field(ge=0)`) would be overridden by one here.
+Int32 = Annotated[int, Le(INT32_MAX), NotBoolean]
+Int64 = Annotated[int, Le(INT64_MAX), NotBoolean]
+# An INTEGER and a BIGINT that may be negative (a rank a check must refuse, a seed, a time).
+SignedInt32 = Annotated[int, Ge(-INT32_MAX - 1), Le(INT32_MAX), NotBoolean]
+SignedInt64 = Annotated[int, Ge(-INT64_MAX - 1), Le(INT64_MAX), NotBoolean]
+# A flag stored as 0 or 1 (TINYINT), never a boolean.
+Bit = Annotated[Literal[0, 1], NotBoolean]
+# An action chunk's dimension: at least 1, an INTEGER[] element.
+Dimension = Annotated[int, Ge(1), Le(INT32_MAX), NotBoolean]
 # No `description` here: an annotated description would override the field's own docstring.
 Sha256 = Annotated[str, Field(pattern=r"^[0-9a-f]{64}$")]
 RouteState = Literal["bypass", "rejected", "authorized"]

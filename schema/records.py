@@ -26,6 +26,7 @@ from schema.record_types import CONTROL_METHODS as CONTROL_METHODS
 from schema.record_types import METHODS as METHODS
 from schema.record_types import RERANKING_METHODS as RERANKING_METHODS
 from schema.record_types import WRONG_FIELD_CONTROLS as WRONG_FIELD_CONTROLS
+from schema.record_types import Bit, Int32, Int64, NotBoolean, SignedInt32, SignedInt64, _Record
 from schema.record_types import CapsuleForm as CapsuleForm
 from schema.record_types import MethodName as MethodName
 from schema.record_types import Parameter as Parameter
@@ -33,7 +34,6 @@ from schema.record_types import Profile as Profile
 from schema.record_types import RouteState as RouteState
 from schema.record_types import Scalar as Scalar
 from schema.record_types import Sha256 as Sha256
-from schema.record_types import _Record
 
 # ---------------------------------------------------------------------------------------------
 # Run header
@@ -70,7 +70,7 @@ class EncoderInfo(_Record):
     """Registry id with its configuration, e.g. "minilm:all-MiniLM-L6-v2" or "open_clip:ViT-B-32"."""
     weights_sha256: Sha256
     """SHA-256 of the weight file(s) as loaded."""
-    dim: int = Field(gt=0)
+    dim: Int32 = Field(gt=0)
     """Embedding dimension."""
 
 
@@ -79,7 +79,7 @@ class MemoryInfo(_Record):
 
     sha256: Sha256
     """Content hash: SHA-256 of the canonical JSON of the memory's entries."""
-    entries: int = Field(ge=0)
+    entries: Int32 = Field(ge=0)
     """Number of entries in the memory."""
     source: str
     """Where the run loaded it from, for humans; the hash is what identifies it."""
@@ -114,7 +114,7 @@ class RunHeader(_Record):
 
     kind: Literal["run_header"] = KIND_RUN
     """Record kind tag."""
-    seq: Literal[0] = 0
+    seq: Annotated[Literal[0], NotBoolean] = 0
     """Position in the file: the header is always record 0."""
     schema_version: str
     """Trace schema version "major.minor"; readers refuse another major."""
@@ -122,17 +122,17 @@ class RunHeader(_Record):
     """Version of the `town` software that wrote the file."""
     run_id: str
     """Id of the run, shared by all its shards."""
-    shard: int = Field(default=0, ge=0)
+    shard: Int32 = Field(default=0, ge=0)
     """Index of this file among the run's shards (0 for a single-file run)."""
     route_prefix: str | None = None
     """Route ids of this file are `<route_prefix>-<n>`, n zero-padded to 6 digits and counting up by one from
     `first_route` in file order (schema 1.2; None in older traces, whose prefix is the first route's)."""
-    first_route: int = Field(default=1, ge=1)
+    first_route: Int64 = Field(default=1, ge=1)
     """Number of the file's first route (an interface that writes a second trace continues its count)."""
     routes_copied: bool = False
     """True when the routes were copied from another trace (`town import lerobot --routes`): they keep that
     trace's ids, so only their uniqueness is checked."""
-    created_unix_ns: int
+    created_unix_ns: SignedInt64
     """When the file was created, in nanoseconds since the Unix epoch."""
     method: MethodName
     """Prompt-authority method every route of the run used."""
@@ -143,9 +143,9 @@ class RunHeader(_Record):
     `canonical`; each route uses the richest its instruction grounds). Schema 1.4; older traces: canonical."""
     renderer: Literal["openvla-oft", "pi05", "identity"]
     """Prompt renderer P that turned resolved instructions into policy prompts."""
-    top_k: int = Field(gt=0)
+    top_k: Int32 = Field(gt=0)
     """Number of memory entries retrieved per admitted route."""
-    max_checks: int = Field(gt=0)
+    max_checks: Int32 = Field(gt=0)
     """Most hard-checker inspections per route."""
     coefficients: Coefficients
     """Compatibility-score coefficients."""
@@ -209,7 +209,7 @@ class Candidate(_Record):
 
     entry_id: str
     """Id of the memory entry."""
-    clip_rank: int = Field(ge=1)
+    clip_rank: Int32 = Field(ge=1)
     """1-based position in the encoder's similarity order (rank_clip)."""
     similarity: float
     """Inner product of normalised embeddings (s_clip)."""
@@ -225,9 +225,9 @@ class Candidate(_Record):
     """Jaccard overlap of the task's target with the context's."""
     m_ctx: float
     """Jaccard overlap of the whole task context string with the entry's."""
-    r_obj: Literal[0, 1]
+    r_obj: Bit
     """1 when the context names an object with zero overlap with the task's (object mismatch)."""
-    r_tgt: Literal[0, 1]
+    r_tgt: Bit
     """1 when the context names a target with zero overlap with the task's (target mismatch)."""
     score: float | None
     """The compatibility score s(h, x); None when the method does not score."""
@@ -236,7 +236,7 @@ class Candidate(_Record):
 class Check(_Record):
     """One hard-checker inspection of a reranked candidate."""
 
-    rank: int = Field(ge=1)
+    rank: Int32 = Field(ge=1)
     """1-based position in the reranked order."""
     entry_id: str
     """Id of the inspected memory entry."""
@@ -255,9 +255,9 @@ class Grounding(_Record):
     entry's qualifier, "black bowl between plate and ramekin") or `template` (the entry's own wording)."""
     required: tuple[str, ...]
     """The capsule's required units, in order (`schema.grounding.capsule_required` / `template_required`)."""
-    matched: tuple[int, ...]
+    matched: tuple[Int32, ...]
     """For each required unit, the index of the instruction unit (`schema.grounding.units`) that grounds it."""
-    preamble: int = Field(default=0, ge=0)
+    preamble: Int32 = Field(default=0, ge=0)
     """How many leading units (through the first clause break) are a scene-setting preamble, set aside."""
 
 
@@ -286,32 +286,32 @@ class Capsule(_Record):
 class Budget(_Record):
     """How much slow-path work the route did (I3)."""
 
-    retrievals: int = Field(ge=0)
+    retrievals: Int32 = Field(ge=0)
     """Memory retrievals made."""
-    scores: int = Field(ge=0)
+    scores: Int32 = Field(ge=0)
     """Compatibility scores computed."""
-    checks: int = Field(ge=0)
+    checks: Int32 = Field(ge=0)
     """Hard-checker inspections made."""
-    renders: int = Field(ge=0)
+    renders: Int32 = Field(ge=0)
     """Capsules rendered."""
-    resolutions: int = Field(ge=0)
+    resolutions: Int32 = Field(ge=0)
     """Prompt resolutions made."""
 
 
 class Timings(_Record):
     """Wall-clock nanoseconds per stage; informative only, never part of a decision."""
 
-    parse_ns: int = 0
+    parse_ns: SignedInt64 = 0
     """Parsing the instruction (ParseTask) and admission."""
-    encode_ns: int = 0
+    encode_ns: SignedInt64 = 0
     """Encoding the instruction (a cache hit when it was seen before)."""
-    retrieve_ns: int = 0
+    retrieve_ns: SignedInt64 = 0
     """Retrieving candidates from the memory."""
-    score_ns: int = 0
+    score_ns: SignedInt64 = 0
     """Scoring and reranking candidates."""
-    check_ns: int = 0
+    check_ns: SignedInt64 = 0
     """Running the hard checker (strict: including rendering the task's own capsule once)."""
-    render_ns: int = 0
+    render_ns: SignedInt64 = 0
     """Rendering the Base and resolved prompts and hashing them."""
 
 
@@ -337,7 +337,7 @@ class Route(_Record):
 
     kind: Literal["route"] = KIND_ROUTE
     """Record kind tag."""
-    seq: int = Field(default=0, ge=0)
+    seq: Int64 = Field(default=0, ge=0)
     """Position in the file, stamped by the writer."""
     route_id: str
     """Id of the route, unique within the run."""
@@ -367,7 +367,7 @@ class Route(_Record):
     """Hard-checker inspections, in the order they were made."""
     state: RouteState
     """`bypass` (slow path not run), `rejected` (no candidate authorized) or `authorized`."""
-    authorized_rank: int | None
+    authorized_rank: SignedInt32 | None
     """1-based rank in `order` of the candidate that rendered the prompt (j*), if any."""
     authorized_entry_id: str | None
     """Entry id of that candidate, if any."""
@@ -403,13 +403,13 @@ class TraceEnd(_Record):
 
     kind: Literal["trace_end"] = KIND_END
     """Record kind tag."""
-    seq: int = Field(default=0, ge=0)
+    seq: Int64 = Field(default=0, ge=0)
     """Position in the file, stamped by the writer."""
-    routes: int = Field(ge=0)
+    routes: Int64 = Field(ge=0)
     """Number of `Route` records in the file."""
-    steps: int = Field(ge=0)
+    steps: Int64 = Field(ge=0)
     """Number of `Step` records in the file."""
-    episodes: int = Field(ge=0)
+    episodes: Int64 = Field(ge=0)
     """Number of `Episode` records in the file."""
     recovery: Literal["recovered", "salvaged"] | None = None
     """Set by `town trace recover`: `recovered` when the source was cut at its end (every complete record

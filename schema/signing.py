@@ -22,13 +22,15 @@ from __future__ import annotations
 
 import base64
 import binascii
+import errno
 import hashlib
 import json
 import os
+import stat
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Final, Literal
+from typing import Any, BinaryIO, Final, Literal
 
 from cryptography.exceptions import InvalidSignature
 from cryptography.hazmat.primitives import serialization
@@ -236,9 +238,22 @@ def public_pem(public: Ed25519PublicKey) -> bytes:
     return public.public_bytes(serialization.Encoding.PEM, serialization.PublicFormat.SubjectPublicKeyInfo)
 
 
+def open_regular(path: str | os.PathLike[str]) -> BinaryIO:
+    """`path` opened for reading, refused before any read unless it is a regular file: a FIFO (whose open and
+    read would block until a writer comes), a socket or a device is an OSError naming what it is."""
+    fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK | getattr(os, "O_CLOEXEC", 0))
+    mode = os.fstat(fd).st_mode
+    if not stat.S_ISREG(mode):
+        os.close(fd)
+        if stat.S_ISDIR(mode):
+            raise IsADirectoryError(errno.EISDIR, "is a folder", os.fspath(path))
+        raise OSError(errno.EINVAL, "not a regular file (a FIFO, socket or device)", os.fspath(path))
+    return os.fdopen(fd, "rb")
+
+
 def _read_key(path: str) -> bytes:
     try:
-        with open(path, "rb") as handle:
+        with open_regular(path) as handle:
             data = handle.read(MAX_KEY_BYTES + 1)
     except FileNotFoundError:
         raise KeyFileMissingError(path) from None
@@ -376,7 +391,7 @@ class VerifiedSignature:
 def read_envelope(sig: str) -> Any:
     """Step 1: the signature file as JSON (SignatureFormatError: unreadable, too large, not JSON)."""
     try:
-        with open(sig, "rb") as handle:
+        with open_regular(sig) as handle:
             data = handle.read(MAX_ENVELOPE_BYTES + 1)
     except OSError as err:
         raise SignatureFormatError(sig, f"cannot read: {err.strerror or err}") from err
@@ -523,4 +538,5 @@ __all__ = [
     "signature_path",
     "statement_for",
     "verify_signature_file",
+    "open_regular",
 ]

@@ -20,7 +20,7 @@ from schema.container import DEFAULT_LIMITS, Limits
 from schema.errors import UsageError
 from schema.outputs import check_file_output, distinct_outputs
 from schema.paths import trace_files
-from verifier.results import FileReport, overall_exit, render_table, write_json, write_junit
+from verifier.results import FileReport, overall_exit, render_table, tile_routes, write_json, write_junit
 from verifier.scan import check_file
 
 if TYPE_CHECKING:
@@ -82,8 +82,18 @@ def check_paths(files: Sequence[Path], jobs: int, *, recompute: bool = False, me
     if jobs <= 1 or len(work) == 1:
         yield from map(_check_task, work)
         return
-    with get_context("spawn").Pool(min(jobs, len(work))) as pool:
+    with get_context(_start_method(recompute)).Pool(min(jobs, len(work))) as pool:
         yield from pool.imap(_check_task, work)
+
+
+def _start_method(recompute: bool) -> str:
+    """How worker processes start. A spawned worker re-imports the verifier (0.3-1.3 s measured here), longer
+    than checking a 25,000-route file now takes, so `fork` where the platform has it: the verifier's process
+    has started no threads by then. R1 rebuilds the interface (torch, its thread pools) in each worker, and
+    forking a process that may hold such threads can deadlock: `--recompute` keeps `spawn`."""
+    import multiprocessing
+
+    return "fork" if not recompute and "fork" in multiprocessing.get_all_start_methods() else "spawn"
 
 
 def _limits(args: argparse.Namespace) -> Limits:
@@ -120,6 +130,7 @@ def run(args: argparse.Namespace) -> int:
     reports = list(check_paths(files, args.jobs, recompute=args.recompute, memory=args.memory,
                                checkpoint=args.checkpoint, manifest=args.manifest, trusted=trusted,
                                require_signature=args.require_signature, limits=_limits(args)))  # fmt: skip
+    tile_routes(reports)  # S1 over the files of one run: their route ids tile
     print(render_table(reports))
     if args.json == "-":
         import json

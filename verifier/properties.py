@@ -59,25 +59,28 @@ def _i1(route: Route, header: RunHeader) -> list[str]:
             reasons.append(f"{route.state} route's resolved_instruction differs from the instruction")
         if route.capsule is not None or route.appended_text is not None or route.authorized_rank is not None:
             reasons.append(f"{route.state} route carries a capsule, appended text or authorized rank")
+        if route.resolved_signature != route.task_signature or not route.signature_preserved:
+            reasons.append(f"{route.state} route's resolved signature or signature_preserved says the task changed")
     return reasons
+
+
+_BUDGET = ("retrievals", "scores", "checks", "renders", "resolutions")
 
 
 def _i3(route: Route, header: RunHeader) -> list[str]:
     b, reasons = route.budget, []
-    expected = {
-        "retrievals": int(route.admitted),
-        "scores": sum(c.score is not None for c in route.candidates),
-        "checks": len(route.checks),
-        "renders": int(route.state == "authorized"),
-        "resolutions": 1,
-    }
-    for name, value in expected.items():
-        if getattr(b, name) != value:
-            reasons.append(f"budget.{name} is {getattr(b, name)}, the logged route implies {value}")
-    limits = {"retrievals": 1, "scores": header.top_k, "checks": min(2, header.max_checks), "renders": 1}
-    for name, limit in limits.items():
-        if getattr(b, name) > limit:
-            reasons.append(f"budget.{name} is {getattr(b, name)}, above the bound {limit}")
+    logged = (b.retrievals, b.scores, b.checks, b.renders, b.resolutions)
+    expected = (int(route.admitted), sum(c.score is not None for c in route.candidates), len(route.checks),
+                int(route.state == "authorized"), 1)  # fmt: skip
+    if logged != expected:
+        for name, value, want in zip(_BUDGET, logged, expected, strict=True):
+            if value != want:
+                reasons.append(f"budget.{name} is {value}, the logged route implies {want}")
+    # Bounds of retrievals, scores, checks and renders (resolutions has its exact value above).
+    limits = (1, header.top_k, min(2, header.max_checks), 1)
+    for name, value, limit in zip(_BUDGET, logged, limits, strict=False):
+        if value > limit:
+            reasons.append(f"budget.{name} is {value}, above the bound {limit}")
     if len(route.candidates) > header.top_k:
         reasons.append(f"{len(route.candidates)} candidates retrieved, K is {header.top_k}")
     if not route.admitted and (route.candidates or route.checks or route.order or route.state != "bypass"):
@@ -241,6 +244,11 @@ def _c3(route: Route, header: RunHeader) -> list[str]:
     if route.state != "authorized":
         return []
     reasons = []
+    if route.signature_preserved != (route.resolved_signature == route.task_signature):
+        # Every profile: the flag the audit database counts signature changes by is the logged signatures' verdict.
+        reasons.append(f"signature_preserved is {str(route.signature_preserved).lower()}, but the resolved signature "
+                       f"{'equals' if route.resolved_signature == route.task_signature else 'differs from'} the "
+                       "task's")  # fmt: skip
     if route.resolved_prompt != spec.render_prompt(header.renderer, route.resolved_instruction):
         reasons.append(f"resolved_prompt is not P(resolved_instruction) under renderer {header.renderer}")
     if route.method in ("raw_append", "append_meaningless"):

@@ -93,10 +93,10 @@ class Recomputer:
         """
         key = _configuration_key(header)
         reasons = []
+        interface = _interface(header, key, self.inputs)
         if key not in self._reported:
             self._reported.add(key)
-            reasons += shipped_configuration_problems(header)
-        interface = _interface(header, key, self.inputs)
+            reasons += shipped_configuration_problems(header) + rebuilt_header_problems(header, interface.header)
         again = interface.resolve(route.instruction, label=route.label, input_id=route.input_id).route
         logged, recomputed = route.model_dump(mode="json"), again.model_dump(mode="json")
         if logged.get("margins") is None:
@@ -104,6 +104,20 @@ class Recomputer:
             logged.pop("margins", None)
         found: list[str] = reasons + diff_routes(logged, recomputed)
         return found + margin_warnings(again, header.coefficients.alpha_clip)
+
+
+def rebuilt_header_problems(header: RunHeader, rebuilt: RunHeader) -> list[str]:
+    """Where the header's memory and encoder do not describe the ones rebuilt from its hashes (entries, dim, id)."""
+    problems = []
+    for name, logged, again in (
+        ("memory.entries", header.memory and header.memory.entries, rebuilt.memory and rebuilt.memory.entries),
+        ("encoder.dim", header.encoder and header.encoder.dim, rebuilt.encoder and rebuilt.encoder.dim),
+        ("encoder.encoder_id", header.encoder and header.encoder.encoder_id,
+         rebuilt.encoder and rebuilt.encoder.encoder_id),
+    ):  # fmt: skip
+        if logged != again:
+            problems.append(f"run header {name} is {logged!r}, the rebuilt interface's is {again!r}")
+    return problems
 
 
 def margin_warnings(route: Route, alpha_clip: float) -> list[str]:

@@ -56,6 +56,8 @@ class FileReport:
     # The first reason the file is unreadable or malformed (exit 2), if any.
     error: str | None = None
     tallies: dict[str, Tally] = field(default_factory=dict)
+    # (run id, route prefix, first, last route number) of a numbered file (not `routes_copied`): `tile_routes`.
+    route_span: tuple[str, str, int, int] | None = None
 
     def tally(self, property_id: str) -> Tally:
         """The tally of one property (created empty on first use)."""
@@ -90,6 +92,27 @@ class FileReport:
         if self.error is not None:
             return EXIT_MALFORMED
         return EXIT_VIOLATION if any(t.violations for t in self.tallies.values()) else EXIT_OK
+
+
+def tile_routes(reports: Sequence[FileReport]) -> None:
+    """S1 across files: the files of one run and route prefix, checked together, number their routes without a gap
+    or an overlap from the lowest first route (a file with its leading routes removed and `first_route` moved
+    past them is noticed when the file before it is checked too). Each finding goes to the later file; files with
+    the same span are taken for copies of one file."""
+    runs: dict[tuple[str, str], list[tuple[int, int, FileReport]]] = {}
+    for report in reports:
+        if report.route_span is not None:
+            run_id, prefix, first, last = report.route_span
+            runs.setdefault((run_id, prefix), []).append((first, last, report))
+    for (_, prefix), found in runs.items():
+        # Files with the same span are copies of one file (a trace beside an edited copy): compared once.
+        files = sorted({(f, last): (f, last, r) for f, last, r in reversed(found)}.values(), key=lambda f: f[:2])
+        for (_, last, before), (first, _, report) in zip(files, files[1:], strict=False):
+            if first == last + 1:
+                continue
+            what = "routes removed between the files" if first > last + 1 else "the files overlap"
+            report.add("S1", f"{prefix}-{first:06d}", f"route ids of {prefix} run to {prefix}-{last:06d} in "
+                       f"{before.path}, and this file starts at {prefix}-{first:06d}: {what}")  # fmt: skip
 
 
 def overall_exit(reports: Sequence[FileReport]) -> int:

@@ -65,24 +65,39 @@ class RouteNumbering:
     run header (schema 1.2), so a route removed, moved, repeated or copied in from another run
     breaks the sequence even when `seq` and the `trace_end` counts were renumbered to match.
     Traces before 1.2 name no prefix: the first route's is taken, and it must start with the run
-    id. Files whose routes were copied from another trace (`routes_copied`) are only checked for
-    uniqueness (`RouteIds`).
+    id. Files whose routes were copied from another trace (`routes_copied`) are checked for uniqueness
+    (`RouteIds`) and for ids that count up per prefix (gaps allowed: a subset of the source's routes).
     """
 
     def __init__(self, run_id: str, prefix: str | None, first: int, copied: bool) -> None:
         self.run_id, self.prefix, self.next, self.copied = run_id, prefix, first, copied
+        self.first = first
+        self.last: int | None = None
         self._seen = RouteIds()
+        self._copied_last: dict[str, int] = {}
+
+    def span(self) -> tuple[str, str, int, int] | None:
+        """(run id, prefix, first number, last number) of the routes added, None before the first one."""
+        if self.prefix is None or self.last is None:
+            return None
+        return self.run_id, self.prefix, self.first, self.last
 
     def add(self, route_id: str) -> str | None:
         """Why `route_id` cannot be the file's next route (None: it is)."""
         if self._seen.add(route_id):
             return "route_id logged twice"
-        if self.copied:
-            return None
         match = _NUMBERED.match(route_id)
         if match is None:
-            return f"route_id {route_id!r} is not of the form <prefix>-<number>"
+            return None if self.copied else f"route_id {route_id!r} is not of the form <prefix>-<number>"
         prefix, digits = match.group(1), match.group(2)
+        if self.copied:
+            # Copied routes keep the deployed gate's ids: a subset of its numbering, still counting up in file order.
+            number, last = int(digits), self._copied_last.get(prefix)
+            self._copied_last[prefix] = max(number, last if last is not None else number)
+            if last is not None and number < last:
+                return (f"route_id {route_id!r} after {prefix}-{last:0{len(digits)}d}: copied routes keep their "
+                        "order, and their ids count up")  # fmt: skip
+            return None
         if self.prefix is None:
             if prefix != self.run_id and not prefix.startswith(f"{self.run_id}-"):
                 return f"route_id {route_id!r} does not carry the run id {self.run_id!r}: a route of another run"
@@ -90,9 +105,11 @@ class RouteNumbering:
         expected = f"{self.prefix}-{self.next:06d}"
         self.next += 1
         if route_id == expected:
+            self.last = self.next - 1
             return None
         if prefix != self.prefix:
             return f"route_id {route_id!r} has prefix {prefix!r}, the run's is {self.prefix!r}: a route of another run"
         # Resynchronise, so that one removed route is one finding, not one per route after it.
         self.next = int(digits) + 1
+        self.last = self.next - 1
         return f"route_id {route_id!r} where {expected!r} comes next: routes removed, moved or added"

@@ -7,14 +7,21 @@ Foxglove channels are checked for S1 only and take no part in `seq`), runs the r
 `verifier.properties`, and follows episodes for I2. Its memory is flat in the number of routes:
 the only per-route state, the prompt hash each step must match, is kept only for files whose
 MCAP summary says they hold steps or episodes (or that have no summary to ask).
+
+Route messages, the bulk of a trace, are decoded once by `verifier.fast_route` (strict msgspec
+Structs generated from the models; pydantic reads whatever they refuse, and names the problem), and
+a route's findings are memoised by the bytes its checks read (`fast_route.split`): a later route
+with the same bytes but its own head (`seq`, ids, timings) has only that head validated and its ids
+checked, and reports the same findings under its own id.
 """
 
 from __future__ import annotations
 
 import json
 import os
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 from pydantic import ValidationError
 
@@ -23,16 +30,20 @@ from schema.constants import (
     KIND_BY_TOPIC,
     SCHEMA_MAJOR,
     TOPIC_EPISODE,
+    TOPIC_FOXGLOVE_ROUTE_LOG,
+    TOPIC_ROUTE,
     TOPIC_RUN,
     TOPIC_STEP,
 )
 from schema.container import DEFAULT_LIMITS, Container, ContainerMessage, Limits, summary_topic_counts
 from schema.embedded import embedded_schema_problem
 from schema.errors import TraceError
-from schema.foxglove import foxglove_message_problem, foxglove_schema_problem
+from schema.foxglove import foxglove_message_problem, foxglove_schema_problem, route_log
 from schema.records import MODEL_BY_KIND, Episode, Route, RunHeader, Step, TraceEnd
 from schema.structure import message_problems
-from verifier.properties import CATALOGUE, w1_is_violation, w1_reasons
+from verifier import fast_route
+from verifier.channels import channel_problems
+from verifier.properties import CATALOGUE, w1_is_violation
 from verifier.results import FileReport
 from verifier.route_ids import RouteNumbering
 
@@ -40,6 +51,15 @@ from verifier.route_ids import RouteNumbering
 ROUTE_CHECKS = tuple((p.id, p.check) for p in CATALOGUE if p.check is not None)
 # A route-level recomputation (R1): reasons a route does not reproduce; a reason with `warning = True` is a warning.
 Recompute = Callable[[Route, RunHeader], list[str]]
+# A route's findings from the per-route properties: (property id, reason, warning).
+Finding = tuple[str, str, bool]
+# Distinct routes whose findings one file's scan remembers (each key is about one message: ~4 KiB).
+MEMO_ROUTES = 1024
+
+
+class _Memo(NamedTuple):
+    prompt_sha256: str
+    findings: tuple[Finding, ...]
 
 
 @dataclass
@@ -70,6 +90,12 @@ class _State:
     headless_routes: int = 0
     # (topic, schema name, schema bytes) already compared with the shipped schemas.
     schemas_checked: set[tuple[str, str, bytes]] = field(default_factory=set)
+    # `fast_route.split` key -> the findings of a route with exactly those checked bytes (this file's header).
+    memo: dict[bytes, _Memo] = field(default_factory=dict)
+    # Files with a /foxglove/route_log channel: route id -> (level, message) of the log line its route makes.
+    route_logs: dict[str, tuple[int, str]] | None = None
+    # An episode whose route was copied from the deployed gate's trace (`routes_copied` means only that).
+    imported_episode: bool = False
 
     def s1(self, record_id: str | None, reason: str, malformed: bool = False) -> None:
         self.report.add("S1", record_id, reason, malformed=malformed)
@@ -87,9 +113,14 @@ def check_file(path: str | os.PathLike[str], recompute: Recompute | None = None,
     name = os.fspath(path)
     report = FileReport(path=name)
     state = _State(report=report, keep_routes=_has_episode_records(name))
+    if _has_route_log(name):
+        state.route_logs = {}
     container = Container(name, limits)
+    # Every message is checked for S1: counted once here (the tally first, as before), not per message.
+    s1 = report.tally("S1")
     try:
         for message in container.messages():
+            s1.checked += 1
             _message(state, message, recompute)
     except TraceError as err:
         report.fail(str(err))
@@ -98,6 +129,12 @@ def check_file(path: str | os.PathLike[str], recompute: Recompute | None = None,
     else:
         if not state.ended:
             state.s1(None, "no trace_end record: the file was truncated or its writer never closed it", True)
+        if state.header is not None and state.header.routes_copied and not state.imported_episode:
+            state.s1(None, "routes_copied is set, but no episode ran under a copied route (route_origin 'recorded'): "
+                     "only `town import lerobot --routes` copies routes")  # fmt: skip
+    _channels(state, container)
+    if state.numbering is not None and state.header is not None and not state.header.routes_copied:
+        report.route_span = state.numbering.span()
     # Every route is checked for every per-route property: counted once here, not per route.
     for property_id, _ in ROUTE_CHECKS:
         report.tally(property_id).checked += state.routes - state.headless_routes
@@ -108,6 +145,19 @@ def check_file(path: str | os.PathLike[str], recompute: Recompute | None = None,
         report.add("I2", episode.route_id, f"episode {episode_id} has {episode.steps} steps but no episode record")
     report.routes, report.steps, report.episodes = state.routes, state.steps, state.episodes
     return report
+
+
+def _has_route_log(path: str) -> bool:
+    """Whether the file may hold route log lines (True when its summary cannot tell)."""
+    counts = summary_topic_counts(path)
+    return counts is None or bool(counts.get(TOPIC_FOXGLOVE_ROUTE_LOG, 0))
+
+
+def _channels(state: _State, container: Container) -> None:
+    """S1 on every declared channel, used or not (`verifier.channels`)."""
+    version = state.header.schema_version if state.header is not None else None
+    for problem in channel_problems(container, state.schemas_checked, version):
+        state.s1(None, problem)
 
 
 def _record_id(message: ContainerMessage) -> str | None:
@@ -121,7 +171,6 @@ def _record_id(message: ContainerMessage) -> str | None:
 
 
 def _message(state: _State, message: ContainerMessage, recompute: Recompute | None) -> None:
-    state.report.checked("S1")
     position, topic, seq = message.position, message.topic, message.sequence
     problems = message_problems(message, ended=state.ended)
     for problem in problems:
@@ -139,6 +188,10 @@ def _message(state: _State, message: ContainerMessage, recompute: Recompute | No
         schema_problem = embedded_schema_problem(kind, message.schema_name, message.schema_data, version)
         if schema_problem is not None:
             state.s1(_record_id(message), f"record {position} ({topic}): {schema_problem}")
+    # A file with route log lines reads its routes whole (`_route` keeps the line each one makes).
+    fast = recompute is None and state.header is not None and state.route_logs is None
+    if topic == TOPIC_ROUTE and fast and _fast_route(state, message):
+        return
     try:
         # strict, as the embedded JSON Schema: "true" is not a bool, "1" not an int, NaN not a number.
         record = MODEL_BY_KIND[kind].model_validate_json(message.data, strict=True)
@@ -184,6 +237,23 @@ def _foxglove(state: _State, message: ContainerMessage) -> None:
     problem = foxglove_message_problem(message.topic, message.data)
     if problem is not None:
         state.s1(None, f"{where}: {problem}")
+    elif message.topic == TOPIC_FOXGLOVE_ROUTE_LOG and state.route_logs is not None:
+        _route_log_line(state, where, json.loads(message.data))
+
+
+def _route_log_line(state: _State, where: str, log: dict[str, object]) -> None:
+    """A log line that names its route (`route <id>: ...`, `schema.foxglove.route_log`) says what that route did."""
+    assert state.route_logs is not None
+    text = log["message"]
+    if not isinstance(text, str) or not text.startswith("route ") or ": " not in text:
+        return  # a line of another form names no route: nothing to compare
+    route_id = text[len("route ") : text.index(": ")]
+    expected = state.route_logs.get(route_id)
+    if expected is None:
+        state.s1(route_id, f"{where}: a route log line names route {route_id}, which was not logged before it")
+    elif (log["level"], text) != expected:
+        state.s1(route_id, f"{where}: the route log line is not what route {route_id} logged (its state, capsule, "
+                 "u* or checks differ)")  # fmt: skip
 
 
 def _raw_version(message: ContainerMessage) -> str | None:
@@ -220,30 +290,69 @@ def _header(state: _State, position: int, header: RunHeader) -> None:
     state.report.profile, state.report.method = header.profile, header.method
 
 
+def _fast_route(state: _State, message: ContainerMessage) -> bool:
+    """A route read by `verifier.fast_route` (its findings memoised by the bytes they read): False when
+    the fast decoder refuses the message, which then goes to pydantic as every other record does."""
+    assert state.header is not None
+    cut = fast_route.split(message.data)
+    memo = state.memo.get(cut.key) if cut is not None else None
+    if cut is not None and memo is not None:
+        # The rest of the message is byte for byte a route the decoder accepted: validate what differs.
+        head = fast_route.head_valid(cut.head)
+        if head is not None:
+            seq, route_id = head
+            _sequence(state, message.position, seq, message.sequence, route_id)
+            _route_done(state, route_id, memo.prompt_sha256, memo.findings)
+            return True
+    route = fast_route.decode_route(message.data)
+    if route is None:
+        return False
+    _sequence(state, message.position, route.seq, message.sequence, route.route_id)
+    findings = tuple(_route_findings(route, state.header))
+    if cut is not None and len(state.memo) < MEMO_ROUTES and fast_route.memoisable(cut.key):
+        state.memo[cut.key] = _Memo(route.resolved_prompt_sha256, findings)
+    _route_done(state, route.route_id, route.resolved_prompt_sha256, findings)
+    return True
+
+
+def _route_findings(route: Route, header: RunHeader) -> list[Finding]:
+    """The per-route properties' findings on one route: a function of the route's checked fields and the header."""
+    findings = []
+    for property_id, check in ROUTE_CHECKS:
+        warning = property_id == "W1" and not w1_is_violation(header)
+        findings += [(property_id, reason, warning) for reason in check(route, header)]
+    return findings
+
+
 def _route(state: _State, route: Route, recompute: Recompute | None) -> None:
     assert state.header is not None
-    header, report = state.header, state.report
-    state.routes += 1
-    state.last_route_id = route.route_id
-    for property_id, check in ROUTE_CHECKS:
-        if property_id == "W1":
-            for reason in w1_reasons(route, header):
-                report.add("W1", route.route_id, reason, warning=not w1_is_violation(header))
-            continue
-        for reason in check(route, header):
-            report.add(property_id, route.route_id, reason)
+    findings = _route_findings(route, state.header)
     if recompute is not None:
-        report.checked("R1")
-        for reason in recompute(route, header):
+        state.report.checked("R1")
+        for reason in recompute(route, state.header):
             # verifier.recompute.R1Warning: a margin inside the float tolerance.
-            report.add("R1", route.route_id, reason, warning=getattr(reason, "warning", False))
+            findings.append(("R1", reason, getattr(reason, "warning", False)))
+    if state.route_logs is not None:
+        log = route_log(route, 0)
+        state.route_logs[route.route_id] = (log.level, log.message)
+    _route_done(state, route.route_id, route.resolved_prompt_sha256, findings)
+
+
+def _route_done(state: _State, route_id: str, prompt_sha256: str, findings: Sequence[Finding]) -> None:
+    """Count a checked route, report its findings, and check its id against the file's numbering."""
+    header, report = state.header, state.report
+    assert header is not None
+    state.routes += 1
+    state.last_route_id = route_id
+    for property_id, reason, warning in findings:
+        report.add(property_id, route_id, reason, warning=warning)
     if state.numbering is None:
         state.numbering = RouteNumbering(header.run_id, header.route_prefix, header.first_route, header.routes_copied)
-    problem = state.numbering.add(route.route_id)
+    problem = state.numbering.add(route_id)
     if problem is not None:
-        state.s1(route.route_id, problem)
+        state.s1(route_id, problem)
     if state.keep_routes:
-        state.route_prompts[route.route_id] = route.resolved_prompt_sha256
+        state.route_prompts[route_id] = prompt_sha256
 
 
 def _step(state: _State, step: Step) -> None:
@@ -290,6 +399,10 @@ def _episode(state: _State, episode: Episode) -> None:
         add("I2", episode.route_id, f"episode {episode.episode_id}: its steps ran under route {seen.route_id}")
     if seen.steps != episode.steps:
         add("I2", episode.route_id, f"episode {episode.episode_id}: says {episode.steps} steps, {seen.steps} logged")
+    if episode.steps == 0 and episode.success is not None:
+        add("I2", episode.route_id, f"episode {episode.episode_id}: no step ran, yet its outcome is judged "
+            f"(success {str(episode.success).lower()})")  # fmt: skip
+    state.imported_episode |= episode.route_origin == "recorded"
 
 
 def _end(state: _State, end: TraceEnd) -> None:

@@ -39,8 +39,9 @@ def test_a_one_dimensional_step_is_written_as_before_schema_1_4() -> None:
 @pytest.mark.parametrize(("shape", "problem"), [
     ((2, 2), "action_shape [2, 2] holds 4 values, action has 6"),
     ((), "a chunk has at least one dimension"),
-    ((6, -1), "greater than or equal to 0"),
-], ids=["product-differs", "no-dimensions", "negative"])  # fmt: skip
+    ((6, -1), "greater than or equal to 1"),
+    ((6, 0), "greater than or equal to 1"),
+], ids=["product-differs", "no-dimensions", "negative", "zero"])  # fmt: skip
 def test_a_shape_that_does_not_fit_is_refused(shape: tuple[int, ...], problem: str) -> None:
     with pytest.raises(ValidationError, match=problem.replace("[", r"\[").replace("]", r"\]")):
         _step(action=tuple(float(i) for i in range(6)), action_shape=shape)

@@ -18,6 +18,7 @@ from typing import Any
 
 import duckdb
 import pytest
+from pydantic import ValidationError
 
 from schema.errors import DataError
 from schema.hashing import sha256_file, sha256_text
@@ -67,11 +68,15 @@ def write_arm(interface: TownInterface, path: Path, name: str) -> Path:
                                      initial_state_sha256=state_hash(suite, axis, k), steps=2,
                                      success=outcome(k)))  # fmt: skip
                 n += 1
-        # An episode without an initial-state hash is never paired.
+        # An episode without an initial-state hash is never paired (one step: a judged episode ran at least one).
         route = interface.resolve(texts[0], input_id=f"{name}-nostate").route
         writer.write(route)
+        writer.write(Step(episode_id=f"{name}-nostate", route_id=route.route_id, t=0,
+                          prompt_sha256=route.resolved_prompt_sha256, action=(0.0, 0.0),
+                          state_sha256=sha256_text(f"{name}-nostate 0"), generator=POLICY.policy_id,
+                          generator_sha256=POLICY.parameter_sha256))  # fmt: skip
         writer.write(Episode(episode_id=f"{name}-nostate", route_id=route.route_id, backend="test",
-                             suite=CELLS[0][0], axis=CELLS[0][1], cell="x", steps=0, success=True))  # fmt: skip
+                             suite=CELLS[0][0], axis=CELLS[0][1], cell="x", steps=1, success=True))  # fmt: skip
     return path
 
 
@@ -315,15 +320,19 @@ def _readable_routes(path: Path) -> Iterator[object]:
 
 
 def test_a_value_the_database_cannot_hold(town: Callable[..., TownInterface], traces: Traces, tmp_path: Path) -> None:
+    # The record models bound every integer by its column (schema 1.5): such a seed is no valid record, and a file
+    # that carries one is malformed, refused before the database sees it.
+    with pytest.raises(ValidationError, match="seed"):
+        Episode(episode_id="e", route_id="r", backend="test", seed=2**70, steps=0)
     interface = town(run_id="bigseed")
     path = tmp_path / "bigseed.mcap"
     with TraceWriter(path, interface.header, compact=False) as writer:
         route = writer.write(interface.resolve("put the black bowl on the plate").route)
-        writer.write(Episode(episode_id="e", route_id=route.route_id, backend="test", seed=2**70, steps=0))
+        writer.write(Episode(episode_id="e", route_id=route.route_id, backend="test", seed=2**63 - 1, steps=0))
     out = tmp_path / "a.duckdb"
-    with pytest.raises(db.LoadError, match=r"bigseed\.mcap: records 1 to 2: rejected by the database: .*INT128"):
-        db.build([traces.task_prior, path], out, progress=False)
-    assert rows(out, "SELECT count(*) FROM routes")[0][0] == 10
+    db.build([traces.task_prior, path], out, progress=False)
+    assert rows(out, "SELECT max(seed) FROM episodes")[0][0] == 2**63 - 1
+    assert rows(out, "SELECT count(*) FROM routes")[0][0] == 11
 
 
 @pytest.mark.slow

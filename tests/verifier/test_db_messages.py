@@ -200,7 +200,9 @@ def test_a_value_beyond_bigint_fails_as_before(traces: Traces, tmp_path: Path, m
         d["timings"]["parse_ns"] = 2**70
         return compact(d)
 
-    odd = verified(rewritten(traces.task_prior, tmp_path / "huge.mcap", huge))
+    # The record models bound every integer by its column (schema 1.5): the verifier refuses the file itself.
+    odd = rewritten(traces.task_prior, tmp_path / "huge.mcap", huge)
+    assert check_file(odd).exit_code == 2
     errors = []
     for from_messages in (True, False):
         monkeypatch.setattr(db_load, "FROM_MESSAGES", from_messages)
@@ -209,7 +211,7 @@ def test_a_value_beyond_bigint_fails_as_before(traces: Traces, tmp_path: Path, m
             db.build([traces.strict, odd], out, progress=False)
         errors.append(str(caught.value))
         assert db.query(out, "SELECT path FROM runs")[1] == [(str(traces.strict.resolve()),)]
-    assert errors[0] == errors[1] and "rejected by the database" in errors[0]
+    assert errors[0] == errors[1] and "parse_ns" in errors[0]
 
 
 def test_a_failure_halfway_leaves_nothing_of_the_first_attempt(traces: Traces, tmp_path: Path,
