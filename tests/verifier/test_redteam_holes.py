@@ -30,17 +30,17 @@ from typing import Any
 
 import pytest
 from mcap.records import Channel, Schema
-from mcap.writer import CompressionType, Writer
 
-from schema.constants import MCAP_PROFILE, TOPIC_FOXGLOVE_CAMERA, TOPIC_FOXGLOVE_ROUTE_LOG
+from schema.constants import TOPIC_FOXGLOVE_CAMERA, TOPIC_FOXGLOVE_ROUTE_LOG
 from schema.foxglove import CompressedImage, foxglove_json_schema, route_log, time_of_ns
 from schema.hashing import sha256_text
-from schema.io import RawMessage, TraceWriter, iter_trace
+from schema.io import RawMessage, TraceWriter
 from schema.records import Episode, Step
 from tests.verifier import forge
 from tests.verifier.conftest import POLICY
 from tests.verifier.forge import EPISODE, ROUTE, STEP, Trace
 from tests.verifier.test_forgeries import Verdict, town, verify
+from tests.verifier.test_foxglove_channels import _rewrite as rewrite_messages
 from town_core.interface import TownInterface
 
 Json = dict[str, Any]
@@ -335,24 +335,14 @@ def foxglove_trace(town: Callable[..., TownInterface], tmp_path_factory: pytest.
 
 def _rewrite(src: Path, dst: Path, topic: str, change: Callable[[Json], Json]) -> Path:
     """`src` written again with the real `mcap` writer, the first message of `topic` changed."""
-    messages: list[RawMessage] = list(iter_trace(src, validate=False))
-    at = next(i for i, m in enumerate(messages) if m.topic == topic)
-    data = change(json.loads(messages[at].payload))
-    messages[at] = messages[at]._replace(payload=json.dumps(data, separators=(",", ":")).encode())
-    with open(dst, "wb") as handle:
-        writer = Writer(handle, compression=CompressionType.ZSTD, enable_data_crcs=True)
-        writer.start(profile=MCAP_PROFILE, library="town tests/verifier/test_redteam_holes")
-        channels: dict[tuple[str, str, bytes], int] = {}
-        for position, m in enumerate(messages):
-            key = (m.topic, m.schema_name, m.schema_data)
-            if key not in channels:
-                schema_id = writer.register_schema(m.schema_name, m.schema_encoding, m.schema_data)
-                channels[key] = writer.register_channel(m.topic, m.message_encoding, schema_id)
-            writer.add_message(channels[key], log_time=position, data=m.payload, publish_time=position,
-                               sequence=m.seq)  # fmt: skip
-            writer.flush()  # type: ignore[no-untyped-call]
-        writer.finish()  # type: ignore[no-untyped-call]
-    return dst
+
+    def edit(messages: list[RawMessage]) -> list[RawMessage]:
+        at = next(i for i, m in enumerate(messages) if m.topic == topic)
+        data = change(json.loads(messages[at].payload))
+        messages[at] = messages[at]._replace(payload=json.dumps(data, separators=(",", ":")).encode())
+        return messages
+
+    return rewrite_messages(src, dst, edit)
 
 
 def test_the_honest_foxglove_trace_passes_and_its_rewrite_too(foxglove_trace: Path, tmp_path: Path) -> None:
