@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import json
 import os
+import stat
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import NamedTuple
@@ -112,6 +113,9 @@ def check_file(path: str | os.PathLike[str], recompute: Recompute | None = None,
     """Check every property on one trace file; never raises for bad data (it is in the report)."""
     name = os.fspath(path)
     report = FileReport(path=name)
+    if _not_regular(name):  # a FIFO or a device: opening it could block for ever
+        report.fail(f"{name}: not a regular file (a FIFO, socket or device); a trace is a file")
+        return report
     state = _State(report=report, keep_routes=_has_episode_records(name))
     if _has_route_log(name):
         state.route_logs = {}
@@ -145,6 +149,14 @@ def check_file(path: str | os.PathLike[str], recompute: Recompute | None = None,
         report.add("I2", episode.route_id, f"episode {episode_id} has {episode.steps} steps but no episode record")
     report.routes, report.steps, report.episodes = state.routes, state.steps, state.episodes
     return report
+
+
+def _not_regular(path: str) -> bool:
+    """Whether `path` exists and is not a regular file (a missing file is the container's to report)."""
+    try:
+        return not stat.S_ISREG(os.stat(path).st_mode)
+    except OSError:
+        return False
 
 
 def _has_route_log(path: str) -> bool:

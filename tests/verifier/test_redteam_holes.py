@@ -450,3 +450,14 @@ def test_an_escaped_route_id_key_never_rides_the_memo(strict: Trace, tmp_path: P
     monkeypatch.setattr(forge, "json_bytes", lambda v: raw[v["__raw__"]] if isinstance(v, dict) and "__raw__" in v
                         else plain(v))  # fmt: skip
     _refused(verify(_written(trace, tmp_path / "escaped.mcap", sealed=False)), 1, "S1", "route_id logged twice")
+
+
+def test_check_file_on_a_fifo_returns_without_opening_it(tmp_path: Path) -> None:
+    """The library entry point too (not only the CLI's path check): a FIFO is refused, never opened."""
+    os.mkfifo(tmp_path / "fifo.mcap")
+    code = ("import sys; from verifier.scan import check_file; r = check_file(sys.argv[1]); "
+            "print(r.exit_code, r.error)")  # fmt: skip
+    done = subprocess.run([sys.executable, "-c", code, str(tmp_path / "fifo.mcap")], capture_output=True, text=True,
+                          timeout=120, cwd=Path(__file__).resolve().parents[2])  # fmt: skip
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.startswith("2 ") and "not a regular file" in done.stdout, done.stdout
