@@ -38,6 +38,7 @@ from __future__ import annotations
 
 import os
 import shutil
+import stat
 import sys
 import tempfile
 import time
@@ -148,8 +149,11 @@ def _typed_from_all_values(con: duckdb.DuckDBPyConnection) -> None:
 
 
 def is_database(path: StrPath) -> bool:
-    """Whether `path` is a DuckDB database file (by its magic bytes, whatever its name)."""
+    """Whether `path` is a DuckDB database file (by its magic bytes, whatever its name); a FIFO or a
+    device is not, and is never opened (a read could block for ever)."""
     try:
+        if not stat.S_ISREG(os.stat(path).st_mode):
+            return False
         with open(path, "rb") as handle:
             return handle.read(12)[8:12] == _DUCKDB_MAGIC
     except OSError:
@@ -498,6 +502,8 @@ def export_parquet(db: Path, out_dir: Path, *, force: bool = False) -> list[Path
     which cannot write files).
     """
     db = Path(db)
+    if not db.exists():
+        raise UsageError(f"{db}: no such file")  # as every command reports a missing input (exit 3)
     if not is_database(db):
         raise AuditDatabaseError(str(db), "not a DuckDB database")
     out_dir = Path(out_dir)

@@ -335,3 +335,23 @@ def test_eval_on_a_ray_address_nothing_answers_at_is_refused(tmp_path: Path,
     assert code == EXIT_USAGE
     assert "nothing answers there" in one_line(err, "town eval")
     assert not (tmp_path / "ev").exists() or not any((tmp_path / "ev").iterdir())
+
+
+def test_db_export_of_a_missing_database_is_a_usage_error(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    code, err = town(["db", "export", str(tmp_path / "nope.duckdb"), "--parquet", str(tmp_path / "pq")], capsys)
+    assert code == EXIT_USAGE
+    assert "no such file" in one_line(err, "town db")
+    assert not (tmp_path / "pq").exists()
+
+
+def test_sql_on_a_fifo_returns_without_opening_it(tmp_path: Path) -> None:
+    """`town sql` looks for a DuckDB file among its inputs first: a FIFO must not be opened to ask."""
+    import subprocess
+    import sys
+
+    os.mkfifo(tmp_path / "fifo.duckdb")
+    code = "import sys; from town_cli.main import main; sys.exit(main(sys.argv[1:]))"
+    done = subprocess.run([sys.executable, "-c", code, "sql", str(tmp_path / "fifo.duckdb"), "SELECT 1"],
+                          capture_output=True, text=True, timeout=120, cwd=REPO)  # fmt: skip
+    assert done.returncode == EXIT_USAGE, done.stderr
+    assert "not a regular file" in done.stderr and len(done.stderr.strip().splitlines()) == 1, done.stderr
