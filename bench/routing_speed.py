@@ -219,8 +219,9 @@ def measure(args: Any) -> dict[str, Any]:
     report["uncached_quiet"] = uncached_rounds(variants, texts, args.rounds, args.routing_decisions)
     if args.burners:
         busy_variants = {k: v for k, v in variants.items() if k != "float64, 1 thread"}
+        unseen = texts[200:] or texts  # texts the quiet rounds did not use, when there are enough
         report["uncached_busy"] = busy(
-            args.burners, lambda: uncached_rounds(busy_variants, texts[200:], 2, max(10, args.routing_decisions // 2))
+            args.burners, lambda: uncached_rounds(busy_variants, unseen, 2, max(10, args.routing_decisions // 2))
         )
         report["burners"] = args.burners
     report["route_file"] = {

@@ -59,9 +59,9 @@ def measure_runner(spec: dict[str, Any]) -> dict[str, Any]:
     totals = {"runner_cpu_s": 0.0, "env_build_cpu_s": 0.0, "control_steps": 0, "episodes": 0}
     run, init, close = replay.runner.run_episode, env_cls.__init__, env_cls.close
 
-    def timed_run(env: Any, episode: Any, max_steps: int) -> Any:
+    def timed_run(env: Any, episode: Any, max_steps: int, **options: Any) -> Any:
         start = time.process_time()
-        record = run(env, episode, max_steps)
+        record = run(env, episode, max_steps, **options)
         totals["runner_cpu_s"] += time.process_time() - start
         totals["control_steps"] += record.steps
         totals["episodes"] += 1

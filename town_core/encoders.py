@@ -355,6 +355,7 @@ def build_encoder(spec: str = MINILM_SPEC, checkpoint: str | Path | None = None)
         return MiniLMEncoder(precision=MINILM_SPECS[spec])
     if spec.startswith(OPEN_CLIP_PREFIX) and spec != OPEN_CLIP_PREFIX:
         if checkpoint is None:
-            raise EncoderUsageError(f"encoder '{spec}' needs a checkpoint file (pass checkpoint=...)")
+            raise EncoderUsageError(f"encoder '{spec}' needs a local checkpoint file "
+                                    "(--checkpoint FILE; checkpoint= in Python)")
         return OpenClipEncoder(spec.removeprefix(OPEN_CLIP_PREFIX), checkpoint)
     raise UnknownNameError("encoder", spec, [*MINILM_SPECS, f"{OPEN_CLIP_PREFIX}<ARCH>"])

@@ -44,6 +44,7 @@ from schema.records import MODEL_BY_KIND, Episode, Route, RunHeader, Step, Trace
 from schema.structure import message_problems
 from verifier import fast_route
 from verifier.channels import channel_problems
+from verifier.grounded import grounded_strict
 from verifier.properties import CATALOGUE, w1_is_violation
 from verifier.results import FileReport
 from verifier.route_ids import RouteNumbering
@@ -300,6 +301,13 @@ def _header(state: _State, position: int, header: RunHeader) -> None:
         return
     state.header = header
     state.report.profile, state.report.method = header.profile, header.method
+    if header.profile == "strict" and header.method == "town" and not grounded_strict(header):
+        # Before 1.4 no grounding certificate binds a strict capsule to the instruction: only the logged task
+        # signature does, and the verifier has no parser of its own to check that signature against the text.
+        state.report.add("W1", None, f"schema {header.schema_version}: strict routes carry no grounding "
+                         "certificate, so a capsule is bound to its instruction only by the logged task "
+                         "signature, which this verifier cannot derive from the text (schema 1.4 added the "
+                         "certificate)", warning=True)  # fmt: skip
 
 
 def _fast_route(state: _State, message: ContainerMessage) -> bool:

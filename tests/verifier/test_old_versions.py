@@ -77,3 +77,14 @@ def test_the_schema_1_4_golden_traces_read_and_verify(name: str) -> None:
     report = check_file(OLD / name)
     assert report.error is None and report.exit_code == 0
     assert report.tallies["C3"].checked == len(trace.routes) > 0
+
+
+@pytest.mark.parametrize(("name", "warned"), [("strict-schema-1.3.mcap", True), ("paper-schema-1.3.mcap", False),
+                                              ("strict-schema-1.4.mcap", False)])  # fmt: skip
+def test_a_strict_trace_before_1_4_is_warned_that_no_certificate_binds_its_capsules(name: str, warned: bool) -> None:
+    # A red team edited a real 1.3 strict route's instruction to a negation of its capsule, every hash
+    # recomputed: 1.3's rules cannot see it (no certificate), so the file says what it does not prove.
+    report = check_file(OLD / name)
+    notes = [o.reason for o in report.tallies["W1"].offenders if o.warning and o.route_id is None]
+    assert report.exit_code == 0
+    assert any("no grounding certificate" in n for n in notes) is warned
