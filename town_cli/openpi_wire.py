@@ -120,3 +120,49 @@ class MapFrame:
         count = len(kept) + len(added)
         header = bytes(msgpack.Packer().pack_map_header(count))
         return header + b"".join(kept) + b"".join(added)
+
+
+# Integers beyond this magnitude have no exact float64 (the trace's action values).
+_EXACT_INT = 2**53
+
+
+def action_chunk(actions: Any) -> tuple[tuple[float, ...], tuple[int, ...] | None]:
+    """(values in row-major order, shape) of a reply's `actions`, as a step records it; shape None for a 1-D one.
+
+    Only a real numeric array is an action: a numpy array (or a msgpack array of arrays) of floats of
+    at most 64 bits or of integers a float64 holds exactly, with at least one dimension and every
+    dimension at least 1. Anything else (booleans, complex numbers, strings, a 0-d array or scalar, an
+    empty or ragged list, a (10, 0) chunk) is a `WireError` naming what it is: the trace records the
+    action the client receives exactly, or the client does not receive it."""
+    if isinstance(actions, np.ndarray):
+        array = actions
+    elif isinstance(actions, list | tuple):
+        array = _list_array(actions)
+    else:
+        raise WireError(f"'actions' is a {type(actions).__name__}, not an array of numbers")
+    kind = array.dtype.kind
+    if kind not in "fiu" or (kind == "f" and array.dtype.itemsize > 8):
+        raise WireError(f"'actions' has dtype {array.dtype}: an action is real numbers (float or integer)")
+    if array.ndim == 0 or 0 in array.shape:
+        raise WireError(f"'actions' has shape {list(array.shape)}: an action has every dimension at least 1")
+    if kind in "iu" and array.dtype.itemsize > 4 and not -_EXACT_INT <= array.min() <= array.max() <= _EXACT_INT:
+        raise WireError("'actions' holds integers beyond 2**53, which no float64 holds exactly")
+    values = tuple(array.astype(np.float64).ravel().tolist())
+    return values, (tuple(int(n) for n in array.shape) if array.ndim > 1 else None)
+
+
+def _list_array(actions: list[Any] | tuple[Any, ...]) -> np.ndarray:
+    """A msgpack array of numbers (nested, rectangular) as a numpy array; `WireError` for anything else."""
+    try:
+        array = np.array(actions, dtype=object)
+    except ValueError as err:  # more dimensions than numpy has, or an inconsistent nesting
+        raise WireError(f"'actions' is not a rectangular array of numbers: {err}") from None
+    leaves = array.ravel().tolist()
+    odd = [v for v in leaves if isinstance(v, bool) or not isinstance(v, int | float)][:1]
+    if odd and isinstance(odd[0], list | tuple):
+        raise WireError("'actions' is not a rectangular array of numbers (its rows differ in length)")
+    if odd:
+        raise WireError(f"'actions' holds a {type(odd[0]).__name__} ({odd[0]!r:.40}): an action is real numbers")
+    if not all(-_EXACT_INT <= v <= _EXACT_INT for v in leaves if isinstance(v, int)):
+        raise WireError("'actions' holds integers beyond 2**53, which no float64 holds exactly")
+    return array.astype(np.float64)

@@ -17,7 +17,15 @@ without them a new episode starts whenever the client's prompt changes. Within a
 by `episode_start` the prompt is locked: another one is refused. An upstream error (openpi sends
 the traceback as a text frame, then closes with 1011) is relayed the same way and fails the
 episode; a client that disconnects ends its episode. Errors of the client's own (a frame that is
-not openpi's format, a missing prompt, a reused episode id) are a text frame and close code 1008.
+not openpi's format, a missing prompt, a reused episode id, an episode id over 256 characters or a
+prompt over `MAX_INSTRUCTION_CHARS`) are a text frame and close code 1008. A reply whose `"actions"`
+is not a real numeric array with every dimension at least 1 (`openpi_wire.action_chunk`) is not
+relayed: a text frame, close code 1011, nothing recorded for it. An episode in which no step ran
+is recorded unjudged (`success` None) whatever its end said.
+
+The upstream's metadata frame is pinned at start (its SHA-256; for an upstream that wants a client's
+key, the first connection's), with or without `--policy-sha256`: a connection whose upstream sends
+other metadata serves another policy, and is refused with 1011 before its first frame.
 
 Exit codes: 0 stopped by SIGINT or SIGTERM with the trace closed, 2 bad data, 3 bad usage (an
 option, `--out`, a port in use), 4 the upstream cannot be reached at start.
@@ -139,6 +147,7 @@ def run(args: argparse.Namespace) -> int:
         from schema.signing import load_signing_key
 
         key = load_signing_key(args.sign)
+    metadata: bytes | None = None
     try:
         metadata = asyncio.run(probe_upstream(args.upstream, timeout=args.upstream_timeout))
     except UpstreamAuthError as err:
@@ -148,10 +157,12 @@ def run(args: argparse.Namespace) -> int:
     except UpstreamError as err:
         print(f"town serve: upstream error: {err}", file=sys.stderr)
         return EXIT_UPSTREAM
-    # Without --policy-id: the upstream's own metadata names it; a server whose metadata changes is another policy.
-    pinned = None
+    # The upstream's metadata is pinned (with or without --policy-sha256): a server whose metadata changes serves
+    # another policy, and its connections are refused. One that wants a client's key: the first connection pins it.
+    pinned = sha256_bytes(metadata) if metadata is not None else None
     if policy is None:
-        pinned = sha256_bytes(metadata)
+        assert pinned is not None
+        # Without --policy-id: the upstream's own metadata names it.
         policy = PolicyInfo(policy_id=f"openpi:{args.upstream}", parameter_sha256=pinned)
     _create(folder)
     town = TownInterface(config, threads=args.threads)

@@ -16,6 +16,7 @@ from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from typing import Any
 
+from pydantic import ValidationError
 from websockets.asyncio.client import ClientConnection, connect
 from websockets.asyncio.server import ServerConnection, serve
 from websockets.exceptions import ConnectionClosed, InvalidHandshake, InvalidStatus, InvalidURI
@@ -23,16 +24,18 @@ from websockets.http11 import Request, Response
 
 from schema.errors import DataError, TownError, UsageError
 from schema.hashing import sha256_bytes
-from town_cli.openpi_wire import MapFrame, WireError, unpackb
+from town_cli.openpi_wire import MapFrame, WireError, action_chunk, unpackb
 from town_cli.openpi_wire import packb as pack
 from town_cli.serve_trace import OPENED_BY_CONTROL, OPENED_BY_PROMPT, ServeEpisode, ServeRecorder
+from town_core.inputs import MAX_INSTRUCTION_CHARS
 from town_core.interface import Resolution, TownInterface
-from town_core.recording import flat_action
 from town_core.wrap import observation_proprio, observation_sha256
 
 CONTROL_KEY, PROMPT_KEY = "__town__", "prompt"
 # RFC 6455 close codes: the client broke the protocol's rules; the server failed (openpi's, with the traceback).
 CLOSE_POLICY, CLOSE_ERROR = 1008, 1011
+# A client's episode id becomes the route's input id and every step's episode id: a name, not a payload.
+MAX_EPISODE_ID_CHARS = 256
 
 
 class UpstreamError(TownError):
@@ -95,7 +98,8 @@ class Proxy:
         self.town, self.upstream, self.timeout = town, upstream, timeout
         self._make_recorder = make_recorder
         self.recorder: ServeRecorder | None = None
-        # The upstream metadata's SHA-256 when it is the policy's identity (no --policy-sha256).
+        # The SHA-256 of the upstream's metadata at start: every connection's must be the same (None: the
+        # upstream wants a client's key, so the first connection's pins it).
         self.pinned = pinned_metadata
         self.requests = 0
         self.stopping = False
@@ -172,10 +176,14 @@ class Proxy:
         upstream, metadata = self._pending.pop(id(client))
         try:
             digest = sha256_bytes(metadata)
-            if self.pinned is not None and digest != self.pinned:
-                await _refuse(client, f"town serve: the upstream's metadata changed since the proxy started "
-                              f"(SHA-256 {digest[:12]}..., the trace names {self.pinned[:12]}...): it serves "
-                              "another policy; restart the proxy", CLOSE_ERROR)  # fmt: skip
+            if self.pinned is None:
+                self.pinned = digest
+            if digest != self.pinned:
+                message = (f"town serve: the upstream's metadata changed since the proxy started (SHA-256 "
+                           f"{digest[:12]}..., pinned {self.pinned[:12]}...): it serves another policy; restart the "
+                           "proxy")  # fmt: skip
+                _log(f"connection {number}", message)
+                await _refuse(client, message, CLOSE_ERROR)
                 return
             try:
                 forwarded = MapFrame.parse(metadata).extended({"town": self.town_metadata})
@@ -200,11 +208,20 @@ async def _refuse(connection: ServerConnection, message: str, code: int) -> None
         pass
 
 
-def _text(value: Any, what: str) -> str | None:
+def _log(where: str, message: str) -> None:
+    """One line on stderr, `town serve: WHERE: MESSAGE` (a client's frame may be huge: the line is not)."""
+    line = "town serve: " + where + ": " + " ".join(message.removeprefix("town serve: ").split())
+    print(line if len(line) <= 300 else line[:297] + "...", file=sys.stderr, flush=True)
+
+
+def _text(value: Any, what: str, limit: int = MAX_INSTRUCTION_CHARS) -> str | None:
+    """A client's string field (None when absent); `DataError` for another type or more than `limit` characters."""
     if value is None:
         return None
     if not isinstance(value, str):
         raise DataError(f"{what} must be a string, got {type(value).__name__}")
+    if len(value) > limit:
+        raise DataError(f"{what} is {len(value)} characters long; the limit is {limit}")
     return value
 
 
@@ -289,8 +306,9 @@ class Session:
         episode = self.episode
         if episode is not None and episode.instruction is not None and instruction != episode.instruction:
             if episode.opened_by == OPENED_BY_CONTROL:
-                return await self._fail(f"town serve: episode {episode.episode_id}: the prompt changed within an "
-                                        "episode opened by episode_start; send episode_end first", CLOSE_POLICY)
+                return await self._fail(f"town serve: episode {episode.episode_id}: the prompt changed within "
+                                        "an episode opened by episode_start; send episode_end first",
+                                        CLOSE_POLICY)  # fmt: skip
             self._close("prompt_change", None)
             episode = None
         if episode is None:
@@ -323,9 +341,9 @@ class Session:
             actions = decoded.get("actions") if isinstance(decoded, dict) else None
             if actions is None:
                 raise DataError("the upstream's reply has no 'actions'")
-            values, shape = flat_action(actions)
+            values, shape = action_chunk(actions)
             self.recorder.step(episode, values, shape, state_sha256=state_sha256, proprio=proprio)
-        except TownError as err:
+        except (TownError, ValidationError) as err:  # ValidationError: a step the trace's model refuses
             # An action the trace cannot hold never reaches the robot.
             return await self._fail(f"town serve: upstream reply not relayed: {err}", CLOSE_ERROR,
                                     closed_by="upstream_error")  # fmt: skip
@@ -345,7 +363,8 @@ class Session:
         fields = frame.decoded()
         verb = fields.get(CONTROL_KEY)
         if verb == "episode_start":
-            episode_id = _text(fields.get("episode_id"), "episode_start's 'episode_id'")
+            # A bad field is a DataError: `_frame` refuses the frame (1008).
+            episode_id = _text(fields.get("episode_id"), "episode_start's 'episode_id'", MAX_EPISODE_ID_CHARS)
             instruction = _text(fields.get(PROMPT_KEY), "episode_start's 'prompt'")
             if self.episode is not None:
                 self._close("episode_start", None)
@@ -364,8 +383,10 @@ class Session:
                 return await self._fail("town serve: episode_end's 'success' must be true, false or absent",
                                         CLOSE_POLICY)  # fmt: skip
             episode = self.episode
+            steps = episode.steps if episode else 0
+            # The outcome as recorded: an episode in which no step ran is not judged (`ServeRecorder.finish`).
             answer = {CONTROL_KEY: "episode_end", "episode_id": episode.episode_id if episode else None,
-                      "steps": episode.steps if episode else 0, "success": success}  # fmt: skip
+                      "steps": steps, "success": success if steps else None}  # fmt: skip
             self._close("episode_end", success)
         else:
             answer = {CONTROL_KEY: "error", "error": f"unknown control frame {verb!r} (episode_start, episode_end)"}
@@ -373,6 +394,9 @@ class Session:
         return None
 
     async def _fail(self, message: str, code: int, *, closed_by: str = "protocol_error") -> tuple[str, bool | None]:
+        """Refuse: `message` to the client as a text frame and close reason, one line on stderr, close `code`."""
+        where = f"episode {self.episode.episode_id}" if self.episode is not None else f"connection {self.number}"
+        _log(where, f"{message} (closed {code})")
         await _refuse(self.client, message, code)
         return closed_by, (False if closed_by == "upstream_error" else None)
 

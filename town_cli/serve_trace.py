@@ -100,7 +100,10 @@ class ServeRecorder:
         episode.steps += 1
 
     def finish(self, episode: ServeEpisode, *, closed_by: str, success: bool | None) -> Episode | None:
-        """Write the episode record; None (nothing written) for an episode that never resolved a route."""
+        """Write the episode record; None (nothing written) for an episode that never resolved a route.
+
+        An episode in which no step ran has no outcome to judge (I2): its `success` is None whatever the client
+        or an upstream error said, and `backend_config["unjudged"]` says what was dropped."""
         if episode.resolution is None:
             return None
         config: dict[str, Scalar] = {
@@ -111,6 +114,9 @@ class ServeRecorder:
             "upstream_metadata_sha256": episode.metadata_sha256,
             **episode.extra,
         }
+        if episode.steps == 0 and success is not None:
+            config["unjudged"] = f"no step ran; {closed_by} said success {str(success).lower()}"
+            success = None
         record = self.writer.write(Episode(
             episode_id=episode.episode_id,
             route_id=episode.resolution.route.route_id,

@@ -55,8 +55,30 @@ def _as_array(value: Any) -> np.ndarray | None:
     return None
 
 
+class _Encoding:
+    """A stand-in for a hash that keeps the bytes `_feed` gives it (a map key's encoding, to order keys by)."""
+
+    def __init__(self) -> None:
+        self.data = bytearray()
+
+    def update(self, data: bytes) -> None:
+        self.data += data
+
+
+def _key_order(key: Any) -> tuple[int, str]:
+    """Where a map key sorts: text keys first, in text order (so a map of text keys hashes as it always
+    has), then every other key (bytes, numbers, ...) by its typed encoding."""
+    if isinstance(key, str):
+        return 0, key
+    encoding = _Encoding()
+    _feed(encoding, key)
+    return 1, encoding.data.hex()
+
+
 def _feed(h: Any, value: Any) -> None:
-    """Feed `value` to the hash `h` in a form that is unambiguous and independent of key order."""
+    """Feed `value` to the hash `h` in a form that is unambiguous and independent of key order.
+
+    Map keys are fed with their type, as values are: the bytes key b"k" and the text key "b'k'" differ."""
     array = _as_array(value)
     if array is not None:
         data = np.ascontiguousarray(array)
@@ -64,7 +86,7 @@ def _feed(h: Any, value: Any) -> None:
         h.update(b"A" + struct.pack("<Q", len(header)) + header + struct.pack("<Q", data.nbytes))
         h.update(data.tobytes())
     elif isinstance(value, Mapping):
-        items = sorted(((str(k), v) for k, v in value.items()), key=lambda item: item[0])
+        items = sorted(value.items(), key=lambda item: _key_order(item[0]))
         h.update(b"M" + struct.pack("<Q", len(items)))
         for key, item in items:
             _feed(h, key)

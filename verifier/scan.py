@@ -48,6 +48,7 @@ from verifier.grounded import grounded_strict
 from verifier.properties import CATALOGUE, w1_is_violation
 from verifier.results import FileReport
 from verifier.route_ids import RouteNumbering
+from verifier.serve_checks import UpstreamIdentity
 
 # The catalogue's per-route properties, in catalogue order.
 ROUTE_CHECKS = tuple((p.id, p.check) for p in CATALOGUE if p.check is not None)
@@ -98,6 +99,8 @@ class _State:
     route_logs: dict[str, tuple[int, str]] | None = None
     # An episode whose route was copied from the deployed gate's trace (`routes_copied` means only that).
     imported_episode: bool = False
+    # `town serve` episodes: the one upstream policy (metadata hash) behind all of them (I2).
+    upstream: UpstreamIdentity = field(default_factory=UpstreamIdentity)
 
     def s1(self, record_id: str | None, reason: str, malformed: bool = False) -> None:
         self.report.add("S1", record_id, reason, malformed=malformed)
@@ -423,6 +426,8 @@ def _episode(state: _State, episode: Episode) -> None:
         add("I2", episode.route_id, f"episode {episode.episode_id}: no step ran, yet its outcome is judged "
             f"(success {str(episode.success).lower()})")  # fmt: skip
     state.imported_episode |= episode.route_origin == "recorded"
+    for reason in state.upstream.findings(episode, state.header):
+        add("I2", episode.route_id, reason)
 
 
 def _end(state: _State, end: TraceEnd) -> None:
