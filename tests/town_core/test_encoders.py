@@ -325,7 +325,7 @@ def test_build_encoder_minilm_by_id_matches(minilm: MiniLMEncoder) -> None:
 @pytest.mark.parametrize(
     ("spec", "checkpoint", "match"),
     [
-        ("open_clip:ViT-B-32", None, "needs a checkpoint"),
+        ("open_clip:ViT-B-32", None, r"needs a local checkpoint file \(--checkpoint FILE"),
         ("minilm", "weights.pt", "do not pass a checkpoint"),
     ],
     ids=["open_clip_without_checkpoint", "minilm_with_checkpoint"],
