@@ -1,7 +1,8 @@
-"""`town db build` on the same traces in one run: the records path before, the message path after.
+"""`town db build` on the same traces in one run: the build before (a baseline source tree) and now.
 
     python bench/db_load.py [--routes 20000] [--shards 4] [--states-per-cell 30] [--steps 5] [--repeat 3]
         [--writers 2] [--out bench/out/db_load.json] [--cache-dir bench/out/db_load] [--regenerate]
+        [--baseline-rev 6dfed4c] [--no-variants]
 
 Trace set: the 130 embedded LIBERO instructions are resolved once with a real `TownInterface` per
 configuration (town/strict, town/paper, reranked/paper, base), and the resolved Route records are
@@ -14,21 +15,25 @@ Episode record with a seeded outcome. The files are written by `--writers` proce
 under `--cache-dir` and reused while the parameters and the sources of `schema/` and `town_core/`
 are unchanged.
 
-`town db build` verifies every file (`verifier.scan.check_file`), then loads it. Each measurement
+`town db build` verifies every file (`verifier.scan.check_file`) and loads it. Each measurement
 runs in a fresh subprocess, and the rounds interleave them (`--repeat` rounds, medians shown):
 
-- `phases` on the route shards and, apart, on the episode traces, once per path: `check_file` on
-  every file (verification alone), then `verifier.db.build` with the verifier's reports already
-  made (`check_file` replaced by a lookup), which is the load alone. The records path is the one
-  before (`db_load.FROM_MESSAGES = False`, DuckDB's default settings: every row from a validated
-  record, DuckDB's appender); the message path is the one after (`read_json` of the messages).
-- `duckdb`: the ceiling, DuckDB alone: the route shards' messages written as NDJSON beforehand
-  (not timed), then the message path's own SQL (`read_json` into a temporary table, `unnest`,
-  one transaction per file, the same settings, the same tables and keys) into a new database.
+- `verify`: `check_file` on every file, nothing else (verification alone).
+- `records`: the load from validated records (`db_load.FROM_MESSAGES = False`, DuckDB's default
+  settings, every row built in Python and appended), with the verifier's reports already made
+  (`check_file` replaced by a lookup): the load of the first version, for scale.
+- `build` before: `verifier.db.build` from `--baseline-rev` (`git archive` of schema/, town_core/
+  and verifier/ into the cache, on PYTHONPATH): there, verification is its own pass, then the
+  load walks the file again and reads every route message through `read_json`. Empty
+  `--baseline-rev`: no baseline rows.
+- `build` now: `verifier.db.build` as `town db build` runs it, `--jobs 1` and `--jobs 2`, then the
+  incremental rebuild that skips every file; and (unless `--no-variants`) `--jobs 1` with one
+  DuckDB setting changed from `db_load.LOAD_SETTINGS` per row (`VARIANTS`).
+- `duckdb`: DuckDB alone, the baseline's own SQL: the route shards' messages written as NDJSON
+  beforehand (not timed), then `read_json` into a temporary table, `unnest`, one transaction per
+  file, the same settings, tables and keys, into a new database (the ceiling of the baseline).
 - `walk`: `schema.container.Container(path).messages()` over every file and nothing else: what
-  the load would save if the verifier's pass handed it the message bytes.
-- `build`: `verifier.db.build` as `town db build` runs it (verification and load), `--jobs 1`
-  and `--jobs 2`, then the incremental rebuild that skips every file.
+  the baseline's second pass cost before its SQL.
 
 Then, once, on the message path's database: `export_parquet` and the latency of `SELECT * FROM
 <view>` for each view. Prints Markdown tables and writes the figures as JSON (every measurement
@@ -65,10 +70,18 @@ SUITES = ("libero_spatial", "libero_object", "libero_goal", "libero_10")
 AXES = ("camera", "robot", "language", "light", "background", "noise", "layout")
 AXIS_EFFECT = {"camera": -0.2, "robot": -0.15, "language": -0.05, "light": 0.0, "background": -0.02,
                "noise": -0.1, "layout": -0.08}  # fmt: skip
-# The load paths compared: the module settings of verifier.db each one runs with.
-PATHS = {
-    "records": {"FROM_MESSAGES": False, "LOAD_SETTINGS": {}},
-    "messages": {},
+# The records path (the first version's load): the module settings of verifier.db it runs with.
+RECORDS = {"FROM_MESSAGES": False, "LOAD_SETTINGS": {}}
+# The commit before the one-pass load (issue 13, goal 4): the baseline build.
+BASELINE_REV = "6dfed4c"
+# One DuckDB setting changed from db_load.LOAD_SETTINGS per variant row of the build now;
+# `templates=0`: db_messages.TEMPLATES = 0, every route message read whole (as distinct decisions are).
+VARIANTS = {
+    "no_templates": {"templates": "0"},
+    "threads_2": {"threads": "2"},
+    "insertion_order_off": {"preserve_insertion_order": "false"},
+    "fsync_none": {"fsync_mode": "none"},
+    "checkpoint_each_file": {"checkpoint_threshold": "1KiB", "auto_checkpoint_skip_wal_threshold": "0"},
 }
 NOTES = (
     "seconds are perf_counter around the measured call only, in a fresh subprocess per measurement; cpu_seconds is"
@@ -86,11 +99,13 @@ NOTES = (
 )
 
 
-def in_subprocess(spec: dict[str, Any]) -> dict[str, Any]:
-    """`worker(spec)` in a fresh interpreter (stderr passes through); the JSON it printed last."""
+def in_subprocess(spec: dict[str, Any], tree: str | None = None) -> dict[str, Any]:
+    """`worker(spec)` in a fresh interpreter (stderr passes through), importing the project from
+    `tree` if given (else this checkout); the JSON it printed last."""
     load = os.getloadavg()[0]
+    env = {**os.environ, "PYTHONPATH": tree} if tree else None
     done = subprocess.run([sys.executable, str(Path(__file__).resolve()), "--worker", json.dumps(spec)],
-                          stdout=subprocess.PIPE, text=True, check=True)  # fmt: skip
+                          stdout=subprocess.PIPE, text=True, check=True, env=env)  # fmt: skip
     result: dict[str, Any] = json.loads(done.stdout.strip().splitlines()[-1])
     result["loadavg_before"] = round(load, 2)
     result["loadavg_after"] = round(os.getloadavg()[0], 2)
@@ -104,14 +119,16 @@ def worker(spec: dict[str, Any]) -> dict[str, Any]:
         return resolve_templates(Path(spec["templates"]))
     if kind == "write":
         return write_files(Path(spec["templates"]), spec["files"])
-    if kind == "phases":
-        return measure_phases(spec["paths"], Path(spec["db"]), spec["path"])
+    if kind == "verify":
+        return measure_verify(spec["paths"])
+    if kind == "records":
+        return measure_records(spec["paths"], Path(spec["db"]))
     if kind == "duckdb":
         return measure_duckdb(spec["paths"], Path(spec["db"]))
     if kind == "walk":
         return measure_walk(spec["paths"])
     if kind == "build":
-        return measure_build(spec["paths"], Path(spec["db"]), spec["jobs"])
+        return measure_build(spec["paths"], Path(spec["db"]), spec["jobs"], spec.get("settings", {}))
     if kind == "views":
         return measure_views(Path(spec["db"]), spec["repeat"])
     if kind == "export":
@@ -276,6 +293,20 @@ def ensure_traces(args: argparse.Namespace) -> tuple[list[Path], dict[str, Any]]
     return paths, manifest
 
 
+def baseline_tree(rev: str, cache: Path) -> str:
+    """schema/, town_core/ and verifier/ at git revision `rev`, exported (once) under `cache`: a
+    folder to put first on PYTHONPATH, so that a worker imports the project as it was."""
+    commit = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--verify", f"{rev}^{{commit}}"],
+                            stdout=subprocess.PIPE, text=True, check=True).stdout.strip()  # fmt: skip
+    tree = cache / f"baseline-{commit[:12]}"
+    if not (tree / "verifier" / "db.py").is_file():
+        tree.mkdir(parents=True, exist_ok=True)
+        archive = subprocess.run(["git", "-C", str(ROOT), "archive", commit, "schema", "town_core", "verifier"],
+                                 stdout=subprocess.PIPE, check=True).stdout  # fmt: skip
+        subprocess.run(["tar", "-x", "-C", str(tree)], input=archive, check=True)
+    return str(tree)
+
+
 # ---------------------------------------------------------------------------------------------
 # Measurements
 # ---------------------------------------------------------------------------------------------
@@ -309,26 +340,34 @@ class _Timer:
                 "loadavg": self.loadavg}  # fmt: skip
 
 
-def measure_phases(paths: list[str], db_path: Path, path: str) -> dict[str, Any]:
-    """Verification alone, then the load alone (the reports made), on `path`'s settings of verifier.db."""
+def measure_verify(paths: list[str]) -> dict[str, Any]:
+    """Verification alone: `check_file` on every file."""
+    from verifier.scan import check_file
+
+    with _Timer() as verify:
+        reports = [check_file(p) for p in paths]
+    assert all(r.exit_code == 0 for r in reports), "the trace set does not verify"
+    return {"verify": verify.figures(sum(r.routes for r in reports))}
+
+
+def measure_records(paths: list[str], db_path: Path) -> dict[str, Any]:
+    """The load from validated records alone, the verifier's reports made beforehand."""
     from verifier import db, db_load
     from verifier.scan import check_file
 
-    for name, value in PATHS[path].items():
+    for name, value in RECORDS.items():
         # verifier.db imports LOAD_SETTINGS by name; the loader reads FROM_MESSAGES: set both modules.
         for module in (db, db_load):
             setattr(module, name, value)
-    with _Timer() as verify:
-        reports = {str(Path(p).resolve()): check_file(p) for p in paths}
-    assert all(r.exit_code == 0 for r in reports.values()), "the trace set does not verify"
+    reports = {str(Path(p).resolve()): check_file(p) for p in paths}
     routes = sum(r.routes for r in reports.values())
-    db.check_file = lambda p, *a, **k: reports[str(Path(p).resolve())]  # type: ignore[assignment]
+    db_load.check_file = lambda p, *a, **k: reports[str(Path(p).resolve())]  # type: ignore[attr-defined]
     _fresh(db_path)
     with _Timer() as load:
         result = db.build(paths, db_path, progress=False)
     assert result.routes == routes and len(result.loaded) == len(paths)
-    return {"verify": verify.figures(routes), "load": {**load.figures(routes), "rows": result.rows,
-            "rows_per_second": result.rows / load.seconds, "db_bytes": _db_bytes(db_path)}}  # fmt: skip
+    return {"load": {**load.figures(routes), "rows": result.rows, "rows_per_second": result.rows / load.seconds,
+                     "db_bytes": _db_bytes(db_path)}}  # fmt: skip
 
 
 def measure_duckdb(paths: list[str], db_path: Path) -> dict[str, Any]:
@@ -337,7 +376,8 @@ def measure_duckdb(paths: list[str], db_path: Path) -> dict[str, Any]:
 
     from schema.constants import TOPIC_ROUTE
     from schema.container import Container
-    from verifier import db, db_load
+    from verifier import db, db_load, db_messages
+    from verifier.db_schema import ROUTE_JSON
 
     files = []
     for i, p in enumerate(paths):
@@ -355,9 +395,9 @@ def measure_duckdb(paths: list[str], db_path: Path) -> dict[str, Any]:
                 for i, f in enumerate(files):
                     con.begin()
                     con.execute('CREATE TEMP TABLE town_routes AS SELECT *, list_reverse("order") AS'
-                                f" town_reversed_order FROM {db_load._read_json(f, db.ROUTE_JSON)}")  # fmt: skip
-                    for table, source in db_load._FROM_ROUTES:
-                        n = con.execute(db_load._insert_select(table, source), (f"{i:064x}", "bench")).fetchone()
+                                f" town_reversed_order FROM {db_messages.read_json(f, ROUTE_JSON)}")  # fmt: skip
+                    for table, source in db_messages.FROM_ROUTES:
+                        n = con.execute(db_messages.insert_select(table, source), (f"{i:064x}", "bench")).fetchone()
                         routes += n[0] if table == "routes" and n else 0
                     con.execute("DROP TABLE town_routes")
                     con.commit()
@@ -381,10 +421,19 @@ def measure_walk(paths: list[str]) -> dict[str, Any]:
     return {"walk": walk.figures(routes)}
 
 
-def measure_build(paths: list[str], db_path: Path, jobs: int) -> dict[str, Any]:
-    """`town db build` as it runs: verification and load, then the rebuild that skips every file."""
-    from verifier import db
+def measure_build(paths: list[str], db_path: Path, jobs: int, settings: dict[str, str]) -> dict[str, Any]:
+    """`town db build` as it runs: verification and load, then the rebuild that skips every file;
+    `settings` changed from the loader's DuckDB settings."""
+    from verifier import db, db_load
 
+    settings = dict(settings)
+    if "templates" in settings:
+        from verifier import db_messages
+
+        db_messages.TEMPLATES = int(settings.pop("templates"))
+    if settings:
+        changed = {**db_load.LOAD_SETTINGS, **settings}
+        db.LOAD_SETTINGS = db_load.LOAD_SETTINGS = changed  # type: ignore[attr-defined]  # db imports it by name
     _fresh(db_path)
     with _Timer() as build:
         result = db.build(paths, db_path, progress=False, jobs=jobs)
@@ -455,17 +504,20 @@ def table(report: dict[str, Any]) -> str:
              f" episodes and {t['steps']:,} steps in {t['episode_files']} episode traces", "",
              f"| route shards, {t['audit_routes']:,} routes | wall s, median (min-max) of {report['repeat']} | CPU s |"
              " routes/s | routes per CPU-s | load |", "|---|---|---|---|---|---|"]  # fmt: skip
-    names = {"verify": "verify (`check_file`)", "load_records": "load, records path (before)",
-             "load_messages": "load, message path (after)", "duckdb": "DuckDB alone: read_json + unnest, same SQL",
-             "walk": "container walk alone", "build_1": "`town db build` after (verify + load), `--jobs 1`",
-             "build_2": "`town db build` after, `--jobs 2`"}  # fmt: skip
+    names = {"verify": "verify alone (`check_file`)", "load_records": "load alone, records path (first version)",
+             "duckdb": "DuckDB alone: the baseline's read_json + unnest SQL", "walk": "container walk alone",
+             "build_before": f"**before** ({report['baseline_rev']}): `town db build --jobs 1`",
+             "build_1": "**now**: `town db build --jobs 1` (one pass)", "build_2": "now: `town db build --jobs 2`",
+             **{f"variant_{k}": f"now, `--jobs 1`, {', '.join(f'{n}={v}' for n, v in d.items())}"
+                for k, d in VARIANTS.items()}}  # fmt: skip
     for key, name in names.items():
         if key in f["routes"]:
             lines.append(_row(name, f["routes"][key]))
     lines += ["", f"| episode traces, {t['episode_routes']:,} routes + steps + episodes | wall s | CPU s | routes/s |"
               " routes per CPU-s | load |", "|---|---|---|---|---|---|"]  # fmt: skip
-    for key in ("verify", "load_records", "load_messages"):
-        lines.append(_row(names[key], f["episodes"][key]))
+    for key in ("verify", "load_records", "build_before", "build_1"):
+        if key in f["episodes"]:
+            lines.append(_row(names[key], f["episodes"][key]))
     r = report["ratios"]
     lines += ["", "ratios (medians of the same run): " + "; ".join(f"{k} {v:.2f}" for k, v in r.items())]
     b = f["routes"]["build_1"]
@@ -496,6 +548,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", default="bench/out/db_load.json")
     p.add_argument("--cache-dir", default="bench/out/db_load")
     p.add_argument("--regenerate", action="store_true", help="rewrite the trace set even if cached")
+    p.add_argument("--baseline-rev", default=BASELINE_REV, help="git revision of the build before ('': none)")
+    p.add_argument("--no-variants", dest="variants", action="store_false", help="skip the DuckDB setting variants")
     p.add_argument("--worker", help=argparse.SUPPRESS)
     args = p.parse_args(argv)
     if args.worker:
@@ -522,21 +576,25 @@ def main(argv: list[str] | None = None) -> int:
         runs[group].setdefault(key, []).append({**result[part], "loadavg": [result["loadavg_before"],
                                                                             result["loadavg_after"]]})  # fmt: skip
 
+    baseline = baseline_tree(args.baseline_rev, cache) if args.baseline_rev else None
     for round_ in range(args.repeat):
         print(f"db_load: round {round_ + 1} of {args.repeat}", file=sys.stderr, flush=True)
         for group, group_paths in (("routes", route_paths), ("episodes", episode_paths)):
-            for path in PATHS:
-                result = in_subprocess({"kind": "phases", "paths": group_paths, "path": path,
-                                        "db": str(cache / f"phases-{group}-{path}.duckdb")})  # fmt: skip
-                record(group, f"load_{path}", result, "load")
-                record(group, "verify", result, "verify")
+            record(group, "verify", in_subprocess({"kind": "verify", "paths": group_paths}), "verify")
+            records = {"kind": "records", "paths": group_paths, "db": str(cache / f"records-{group}.duckdb")}
+            record(group, "load_records", in_subprocess(records), "load")
+            builds = [("build_before", baseline, 1)] if baseline else []
+            for key, tree, jobs in [*builds, ("build_1", None, 1), *([("build_2", None, 2)] * (group == "routes"))]:
+                result = in_subprocess({"kind": "build", "paths": group_paths, "jobs": jobs,
+                                        "db": str(cache / f"{key}-{group}.duckdb")}, tree)  # fmt: skip
+                record(group, key, result, "build")
         record("routes", "duckdb", in_subprocess({"kind": "duckdb", "paths": route_paths,
                                                   "db": str(cache / "duckdb-alone.duckdb")}), "load")  # fmt: skip
         record("routes", "walk", in_subprocess({"kind": "walk", "paths": route_paths}), "walk")
-        for jobs in (1, 2):
-            result = in_subprocess({"kind": "build", "paths": route_paths, "jobs": jobs,
-                                    "db": str(cache / f"audit-jobs{jobs}.duckdb")})  # fmt: skip
-            record("routes", f"build_{jobs}", result, "build")
+        for name, settings in VARIANTS.items() if args.variants else ():
+            result = in_subprocess({"kind": "build", "paths": route_paths, "jobs": 1, "settings": settings,
+                                    "db": str(cache / f"variant-{name}.duckdb")})  # fmt: skip
+            record("routes", f"variant_{name}", result, "build")
     figures = {group: {key: median_of(found) for key, found in by_key.items()} for group, by_key in runs.items()}
     fr, fe = figures["routes"], figures["episodes"]
 
@@ -547,21 +605,24 @@ def main(argv: list[str] | None = None) -> int:
         return float(m["routes_per_second"])
 
     ratios = {
-        "load after/before (routes/s)": per_wall(fr["load_messages"]) / per_wall(fr["load_records"]),
-        "load after/before (per CPU-s)": per_cpu(fr["load_messages"]) / per_cpu(fr["load_records"]),
-        "load after / DuckDB alone (per CPU-s)": per_cpu(fr["load_messages"]) / per_cpu(fr["duckdb"]),
-        "episode traces load after/before (per CPU-s)": per_cpu(fe["load_messages"]) / per_cpu(fe["load_records"]),
-        "verify CPU / load-after CPU": fr["verify"]["cpu_seconds"] / fr["load_messages"]["cpu_seconds"],
-        "walk CPU / load-after CPU": fr["walk"]["cpu_seconds"] / fr["load_messages"]["cpu_seconds"],
+        "verify CPU / build-now CPU": fr["verify"]["cpu_seconds"] / fr["build_1"]["cpu_seconds"],
         "build --jobs 2 / --jobs 1 (routes/s)": per_wall(fr["build_2"]) / per_wall(fr["build_1"]),
     }  # fmt: skip
-    db_path = cache / "audit-jobs1.duckdb"
+    if baseline:
+        ratios = {
+            "build now/before (routes/s)": per_wall(fr["build_1"]) / per_wall(fr["build_before"]),
+            "build now/before (per CPU-s)": per_cpu(fr["build_1"]) / per_cpu(fr["build_before"]),
+            "episode traces build now/before (per CPU-s)": per_cpu(fe["build_1"]) / per_cpu(fe["build_before"]),
+            **ratios,
+        }
+    db_path = cache / "build_1-routes.duckdb"
     print("db_load: timing the views and the Parquet export", file=sys.stderr, flush=True)
     views = in_subprocess({"kind": "views", "db": str(db_path), "repeat": args.repeat})
     views.pop("loadavg_before", None)
     views.pop("loadavg_after", None)
     export = in_subprocess({"kind": "export", "db": str(db_path), "dir": str(cache / "parquet")})
-    report = {"machine": machine, "trace_set": trace_set, "repeat": args.repeat, "figures": figures, "ratios": ratios,
+    report = {"machine": machine, "trace_set": trace_set, "repeat": args.repeat, "baseline_rev": args.baseline_rev,
+              "figures": figures, "ratios": ratios,
               "runs": runs, "views": views, "export": export, "total_seconds": time.perf_counter() - started,
               "loadavg_at_end": list(os.getloadavg()), "notes": NOTES}  # fmt: skip
     rendered = table(report)

@@ -21,10 +21,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     """Write the report; names the files written."""
     from verifier.audit_report import write_report
+    from verifier.db import AuditDatabaseError, is_database
 
     for raw in args.paths:
         if not Path(raw).exists():
             raise UsageError(f"{raw}: no such file or folder")
+        # A file named as a database is read as one, or refused as `town sql` refuses it (not as a trace).
+        if raw.endswith(".duckdb") and Path(raw).is_file() and not is_database(raw):
+            raise AuditDatabaseError(raw, "not a DuckDB database")
     written = write_report(args.paths, Path(args.out), force=args.force, allow_invalid=args.allow_invalid)
     print(f"wrote {len(written)} files to {args.out}: {', '.join(p.name for p in written)}")
     return EXIT_OK

@@ -10,23 +10,27 @@ seq), `episodes` and `steps` (keyed by file_sha256, run_id, episode_id), `verify
 `loaded_files` (when and how fast each file was loaded). Views (`VIEWS`): `route_audit`,
 `sr_by_cell`, `paired_outcomes`, `unverified_traces`.
 
-Before a file is loaded, `verifier.scan.check_file` checks it (`verifier.db_verify`): a file with a
-violation is refused with `RejectedTraceError` unless `allow_invalid`, which loads it flagged
-(`runs.verified = false`, its findings in `verify_findings`). A route or episode id repeated in a
-file is loaded once. Verifying is its own streaming pass and costs more than the load (1.7 times
-its CPU in bench/db_load.py): `town db build` is bound by the verifier.
+Every file is checked by `verifier.scan.check_file` as it is loaded (`verifier.db_verify`): a file
+with a violation is refused with `RejectedTraceError` unless `allow_invalid`, which loads it
+flagged (`runs.verified = false`, its findings in `verify_findings`). A route or episode id
+repeated in a file is loaded once.
 
-A file the verifier passes (every message validated against its model, no violation) is loaded
-from its message bytes: `schema.container.Container` walks it, its route and step messages go, one
-JSON object a line, to a scratch file, and DuckDB's `read_json` reads each batch (up to
-`BATCH_BYTES` of JSON, or `batch_rows` messages) with explicit column types
-(`verifier.db_schema.ROUTE_JSON`); `unnest` gives candidates and checks. No record is built in
-Python but the header's and the episodes'. Anything that path cannot load as the validated records
-would (a value DuckDB refuses, a repeated JSON key, a message that no longer reads) rolls the file
-back and loads it again from its validated records. Files the verifier does not pass (loaded
-with `allow_invalid`, or malformed) are always loaded from validated records: `schema.io.iter_trace`
+Verification and load are one pass (`verifier.db_load.load_file`): the verifier hands every
+message it reads to the loader (`verifier.db_messages.MessageLoad`), which inserts it inside the
+file's open transaction; the transaction is committed only if the verifier's report passes the
+file (every message validated against its model, no violation), and rolled back otherwise. Route
+and step messages go, one JSON object a line, to scratch files, and DuckDB's `read_json` reads
+each batch (up to `BATCH_BYTES` of JSON, or `batch_rows` messages) with explicit column types
+(`verifier.db_schema.ROUTE_JSON`); `unnest` gives candidates and checks. A route whose message
+repeats an earlier route of the file byte for byte but for its head (seq, ids, timings: the
+verifier's memo key, `verifier.fast_route.split`) is read as its head alone and joined to that
+earlier route's rows. No record is built in Python but the header's and the episodes'. Anything
+that path cannot load as the validated records would (a value DuckDB refuses, a repeated JSON
+key, a message that no longer reads) rolls the file back and loads it again from its validated
+records, with the report already made. Files the verifier does not pass (loaded with
+`allow_invalid`, or malformed) are always loaded from validated records: `schema.io.iter_trace`
 streams them (its reader names the damage), rows are gathered in batches of about `BATCH_ROWS` and
-go through DuckDB's appender. bench/db_load.py compares the two paths.
+go through DuckDB's appender. bench/db_load.py compares the build with the one before.
 
 A file is loaded in one transaction: a file that breaks mid-stream leaves no row behind, and `build`
 stops with a `LoadError` naming it, with every earlier file committed. With `jobs > 1`, worker
@@ -55,7 +59,9 @@ from tqdm import tqdm
 from schema.errors import TraceError, UsageError
 from schema.hashing import sha256_file
 from schema.outputs import OutputError, OutputExistsError, StagedFile, StagedFolder, check_file_output, locked
-from verifier.db_load import LOAD_SETTINGS, Counts, load_file, verify_trace
+from verifier.db_guard import open_audit, open_error
+from verifier.db_load import LOAD_SETTINGS, load_file
+from verifier.db_repeats import checked_counts
 
 # The layout is part of this module's API (db.TABLES, db.VIEWS, db.ROUTES, ...).
 from verifier.db_schema import (  # noqa: F401
@@ -63,6 +69,7 @@ from verifier.db_schema import (  # noqa: F401
     CANDIDATES,
     CHECKS,
     EPISODES,
+    HEAD_JSON,
     LOADED_FILES,
     MESSAGE_COLUMNS,
     ROUTE_JSON,
@@ -71,6 +78,7 @@ from verifier.db_schema import (  # noqa: F401
     STEP_JSON,
     STEPS,
     TABLES,
+    TEMPLATE,
     VERIFY_FINDINGS,
     VIEWS,
     Table,
@@ -79,6 +87,7 @@ from verifier.db_types import (
     BATCH_ROWS,
     AuditDatabaseError,
     BuildResult,
+    Counts,
     LoadedFile,
     LoadError,
     RejectedTraceError,
@@ -118,7 +127,7 @@ def _connect(path: str, *, read_only: bool = False, config: _Config | None = Non
     try:
         return duckdb.connect(path, read_only=read_only, config=config or {})
     except duckdb.Error as err:
-        raise AuditDatabaseError(path, f"cannot open as a DuckDB database: {one_line(err)}") from err
+        raise open_error(path, err) from err
 
 
 def _prepare(con: duckdb.DuckDBPyConnection, where: str, *, views: bool = True, enforce: bool = True) -> None:
@@ -183,10 +192,9 @@ def _load_error(err: TraceError | LoadError | OSError, path: str, committed: tup
 def _load_direct(con: duckdb.DuckDBPyConnection, path: Path, sha: str, batch_rows: int,
                  on_routes: Callable[[int], object], committed: tuple[LoadedFile, ...],
                  allow_invalid: bool, scratch: str | None) -> LoadedFile:  # fmt: skip
-    """Verify one file, then load it in its own transaction on `con`."""
+    """Verify one file and load it, in one pass, in its own transaction on `con`."""
     try:
-        report = verify_trace(path, allow_invalid)
-        counts = load_file(con, path, sha, batch_rows, report, allow_invalid, scratch, on_routes)
+        counts = load_file(con, path, sha, batch_rows, allow_invalid, scratch, on_routes)
     except (TraceError, LoadError, OSError) as err:
         raise _load_error(err, str(path), committed) from err
     return counts.loaded(str(path), sha)
@@ -206,13 +214,12 @@ def _stage(job: _StageJob) -> Counts:
 
     Its errors (`TraceError`, `LoadError`, `OSError`) pickle: the pool re-raises them in the parent.
     """
-    report = verify_trace(Path(job.path), job.allow_invalid)
     con = duckdb.connect(job.stage, config={"threads": 1})
     con.execute("SET enable_progress_bar = false")
     try:
         _prepare(con, job.stage, views=False, enforce=False)
-        return load_file(con, Path(job.path), job.sha, job.batch_rows, report, job.allow_invalid,
-                          os.path.dirname(job.stage))  # fmt: skip
+        return load_file(con, Path(job.path), job.sha, job.batch_rows, job.allow_invalid,
+                         os.path.dirname(job.stage))  # fmt: skip
     finally:
         con.close()
 
@@ -226,6 +233,7 @@ def _merge(con: duckdb.DuckDBPyConnection, job: _StageJob, counts: Counts,
         try:
             for table in TABLES:
                 con.execute(f"INSERT INTO {table.name} SELECT * FROM {_STAGE}.{table.name}")
+            counts = checked_counts(con, job.path, job.sha, counts, job.allow_invalid, committed)  # loaded once
             con.commit()
         except duckdb.Error as err:
             con.rollback()
@@ -325,15 +333,18 @@ def build(paths: Source, out: Path, *, progress: bool = True, jobs: int = 1,
     parallel worker processes (committed in the given order all the same). Progress goes to stderr
     when `progress` and stderr is a terminal. Raises `UsageError` for a missing path or no traces.
 
-    Every file is checked by the verifier first (`verifier.scan.check_file`): one with a violation
-    stops the build with `RejectedTraceError` (a `LoadError`) naming its first property, unless
+    Every file is checked by the verifier (`verifier.scan.check_file`) in the pass that loads it,
+    and its transaction is committed only once the verdict is known: one with a violation stops
+    the build with `RejectedTraceError` (a `LoadError`) naming its first property, unless
     `allow_invalid`, which loads it with `runs.verified = false` and its findings in
     `verify_findings` (`result.unverified` lists such files). A route or episode logged twice is
     loaded once.
 
     Evidence: the build runs on a copy beside `out` (`schema.outputs.StagedFile`), moved into
     place when it ends, so a killed build leaves `out` byte-identical and a failed first build
-    leaves no file. An existing `out` must be a DuckDB database (it is extended, never replaced);
+    leaves no file. An existing `out` must be a DuckDB database (it is extended, never replaced),
+    and a town audit with every table (`verifier.db_guard.check_layout`: else `AuditDatabaseError`,
+    unchanged, rather than a dropped table recreated empty beside the `runs` that lists its files);
     `out` must not be one of `paths`; a second build of the same `out` while one runs stops at
     once. All three are `OutputError`s (usage errors).
     """
@@ -342,6 +353,8 @@ def build(paths: Source, out: Path, *, progress: bool = True, jobs: int = 1,
     existed = out.exists()
     if existed and not is_database(out):
         raise OutputError(out, "exists and is not a DuckDB database; will not replace it")
+    if existed:  # extended only if it is a town audit with every table: one dropped would be recreated empty
+        open_audit(str(out)).close()
     with locked(out) if existed else nullcontext():
         staged = StagedFile(out, force=existed, fresh_name=True)
         try:
@@ -414,8 +427,10 @@ def connect(source: Source, *, progress: bool = False, jobs: int = 1,
     (loaded into a fresh in-memory database, with the errors of `build`: a trace the verifier
     rejects is refused unless `allow_invalid`; a database says in `runs.verified` what it holds).
 
-    Either way the connection has no file-system access (`enable_external_access = false`: no
-    COPY TO, read_csv, ATTACH of a file, EXPORT, INSTALL or LOAD) and its configuration is locked,
+    A database is opened by `verifier.db_guard.open_audit`: refused unless its tables are town's,
+    town's views shadowing any stored in it. Either way the connection has no file-system access
+    (`enable_external_access = false`: no COPY TO, read_csv, ATTACH of a file, EXPORT, INSTALL or
+    LOAD) and its configuration is locked,
     so a query over an audit cannot touch the file system; such a query fails with `SqlError`."""
     items = _as_list(source)
     named_db = [p for p in items if is_database(p) or (Path(p).suffix == ".duckdb" and Path(p).is_file())]
@@ -425,7 +440,7 @@ def connect(source: Source, *, progress: bool = False, jobs: int = 1,
         db = os.fspath(named_db[0])
         if not is_database(db):
             raise AuditDatabaseError(db, "not a DuckDB database")
-        con = _connect(db, read_only=True, config=_LOCKED_DOWN)
+        con = open_audit(db)
     else:
         con = duckdb.connect(":memory:")
         try:
@@ -498,8 +513,9 @@ def export_parquet(db: Path, out_dir: Path, *, force: bool = False) -> list[Path
 
     The folder is written beside `out_dir` and renamed into place when complete
     (`schema.outputs.StagedFolder`): an existing non-empty `out_dir` is replaced only with `force`,
-    and a failed export leaves no folder. The export has its own connection (not `connect`'s,
-    which cannot write files).
+    and a failed export leaves no folder. Only town's base tables are exported, from a connection
+    (`verifier.db_guard.open_audit`) that checks them and can write files in the staged folder
+    alone: a database whose tables are not town's (a view in a table's place) is refused, exit 2.
     """
     db = Path(db)
     if not db.exists():
@@ -508,7 +524,7 @@ def export_parquet(db: Path, out_dir: Path, *, force: bool = False) -> list[Path
         raise AuditDatabaseError(str(db), "not a DuckDB database")
     out_dir = Path(out_dir)
     with StagedFolder(out_dir, force=force, inputs=(db,)) as staged:
-        con = _connect(str(db), read_only=True)
+        con = open_audit(str(db), write_dir=str(staged.path))
         try:
             for table in TABLES:
                 target = staged.path / f"{table.name}.parquet"

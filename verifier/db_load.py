@@ -1,42 +1,28 @@
 """Loading one trace file into the audit database, in one transaction (`verifier.db` drives it).
 
-A verified file is loaded from its message bytes (`load_file`: a scratch JSON-lines file per batch
-read by DuckDB's `read_json`); any other file, or one the message path cannot load as its
-validated records would load, from its validated records through DuckDB's appender. See
-`verifier.db` for the guarantees.
+`load_file` verifies the file (`verifier.scan.check_file`) and, in the same pass, loads it from
+its message bytes (`verifier.db_messages`: scratch JSON-lines files read by DuckDB's `read_json`),
+committed only if the verifier passes the file. Any other file, or one the message path cannot
+load as its validated records would load, is loaded from its validated records through DuckDB's
+appender, with the report already made. See `verifier.db` for the guarantees.
 """
 
 from __future__ import annotations
 
 import contextlib
-import json
-import os
 import tempfile
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
 from pathlib import Path
 
 import duckdb
-import numpy as np
-from pydantic import ValidationError
 
-from schema.constants import FOXGLOVE_SCHEMAS, TOPIC_END, TOPIC_EPISODE, TOPIC_ROUTE, TOPIC_RUN, TOPIC_STEP
-from schema.container import DEFAULT_LIMITS, Container, ContainerMessage
-from schema.errors import TraceError
 from schema.io import iter_trace
 from schema.records import Episode, Route, RunHeader, Step
-from verifier.db_schema import (
-    _BODY_TABLES,
-    EPISODES,
-    MESSAGE_COLUMNS,
-    ROUTE_JSON,
-    RUNS,
-    STEP_JSON,
-    VERIFY_FINDINGS,
-    Table,
-)
-from verifier.db_types import BATCH_BYTES, LoadedFile, LoadError, RejectedTraceError, Row, one_line, sql_string
+from verifier.db_messages import INSERT_ERRORS, VERBATIM_ERRORS, MessageLoad, episode_row, insert_rows
+from verifier.db_repeats import checked_counts
+from verifier.db_schema import _BODY_TABLES, RUNS, VERIFY_FINDINGS
+from verifier.db_types import Counts, LoadError, RejectedTraceError, Row, one_line
 from verifier.db_verify import finding_rows, malformed_refusal, refusal, verdict
 from verifier.results import EXIT_OK, FileReport
 from verifier.route_ids import RouteIds
@@ -104,80 +90,16 @@ class _Batch:
         self.size += 1
 
     def add_episode(self, e: Episode) -> None:
-        self.rows["episodes"].append((
-            self.sha, self.run_id, e.episode_id, e.seq, e.route_id, e.backend, e.suite, e.task, e.axis, e.cell,
-            e.seed, e.initial_state_sha256, e.steps, e.success, e.model_sha256,
-            json.dumps(e.backend_config, sort_keys=True), json.dumps(e.perturbation, sort_keys=True),
-        ))  # fmt: skip
+        self.rows["episodes"].append(episode_row(self.sha, self.run_id, e))
         self.size += 1
 
     def flush(self, con: duckdb.DuckDBPyConnection) -> None:
         for table in _BODY_TABLES:
             rows = self.rows[table.name]
             if rows:
-                _insert(con, table, rows)
+                insert_rows(con, table, rows)
                 rows.clear()
         self.size = 0
-
-
-# DuckDB's appender converts each value to its column's type as it buffers it; measured faster
-# here than a numpy column scan typed from every value (the scan is the fallback for duckdb < 2).
-_HAS_APPENDER = hasattr(duckdb.DuckDBPyConnection, "appender")
-
-
-def _insert(con: duckdb.DuckDBPyConnection, table: Table, rows: list[Row]) -> None:
-    """One bulk insert of `rows` into `table`, each value cast to its column's type."""
-    if _HAS_APPENDER:
-        with con.appender(table.name) as appender:
-            appender.append_rows(rows)
-        return
-    n = len(rows)
-    # fromiter keeps each list value (task_issues, reasons, action) as one element, where np.array
-    # would turn equal-length lists into a second dimension.
-    columns = {
-        name: np.fromiter(values, dtype=object, count=n)
-        for (name, _), values in zip(table.columns, zip(*rows, strict=True), strict=True)
-    }
-    con.register("town_batch", columns)
-    try:
-        names = ", ".join(name for name, _ in table.columns)
-        con.execute(f"INSERT INTO {table.name} ({names}) SELECT {names} FROM town_batch")
-    finally:
-        con.unregister("town_batch")
-
-
-# What a value the database cannot hold raises (an integer beyond BIGINT, a lone surrogate).
-_INSERT_ERRORS = (duckdb.Error, OverflowError, UnicodeError)
-
-
-@dataclass(frozen=True)
-class Counts:
-    routes: int
-    steps: int
-    episodes: int
-    rows: int
-    records: int
-    seconds: float
-    verified: bool = True
-    violations: int = 0
-    dropped: int = 0
-
-    def loaded(self, path: str, sha: str) -> LoadedFile:
-        """The `LoadedFile` these counts describe."""
-        return LoadedFile(path, sha, self.routes, self.steps, self.episodes, self.rows, self.seconds,
-                          verified=self.verified, violations=self.violations, dropped=self.dropped)  # fmt: skip
-
-
-def verify_trace(path: Path, allow_invalid: bool) -> FileReport:
-    """`town verify`'s report on `path`; `RejectedTraceError` for a violation unless `allow_invalid`.
-
-    A malformed file is left to the loader, whose reader names the damage precisely.
-    """
-    report = check_file(path)
-    refused = None if allow_invalid else refusal(report)
-    if refused is not None:
-        raise RejectedTraceError(str(path), *refused)
-    return report
 
 
 def _load_records(con: duckdb.DuckDBPyConnection, path: Path, sha: str, batch_rows: int, report: FileReport,
@@ -206,7 +128,7 @@ def _load_records(con: duckdb.DuckDBPyConnection, path: Path, sha: str, batch_ro
         rows += batch.size
         try:
             batch.flush(con)
-        except _INSERT_ERRORS as err:
+        except INSERT_ERRORS as err:
             problem = f"rejected by the database: {one_line(err)}"
             raise LoadError(str(path), f"records {first} to {last}", problem) from err
         if on_routes is not None:
@@ -265,26 +187,23 @@ def _finish(con: duckdb.DuckDBPyConnection, path: Path, sha: str, header: RunHea
         con.execute("INSERT INTO loaded_files VALUES (?, ?, ?, ?, ?, ?)",
                     (sha, resolved, path.stat().st_size, body.records, time.time_ns(), seconds))  # fmt: skip
         if findings:
-            _insert(con, VERIFY_FINDINGS, findings)
-    except _INSERT_ERRORS as err:
+            insert_rows(con, VERIFY_FINDINGS, findings)
+    except INSERT_ERRORS as err:
         raise LoadError(str(path), "record 0 (run header)", f"rejected by the database: {one_line(err)}") from err
     verified, violations, _ = checked
     return Counts(body.routes, body.steps, body.episodes, body.rows + 2 + len(findings), body.records, seconds,
                    verified, violations, len(dropped))  # fmt: skip
 
 
+def _rollback(con: duckdb.DuckDBPyConnection) -> None:
+    with contextlib.suppress(duckdb.TransactionException):  # a failed COMMIT has ended it already
+        con.rollback()
+
+
 # ---------------------------------------------------------------------------------------------
-# A verified file, from its message bytes
+# One file: verified, and loaded in the same pass
 # ---------------------------------------------------------------------------------------------
 
-
-class _NotVerbatim(Exception):
-    """The message path cannot load this file as its validated records would load."""
-
-
-# What makes the message path give the file back to the validated path (which then loads it, or
-# raises the error that names the problem).
-_VERBATIM_ERRORS = (*_INSERT_ERRORS, OSError, TraceError, ValidationError, _NotVerbatim)
 # Whether verified files are loaded from their message bytes (False: every file from validated
 # records, the way bench/db_load.py measures the path before it).
 FROM_MESSAGES = True
@@ -296,164 +215,49 @@ FROM_MESSAGES = True
 LOAD_SETTINGS: dict[str, str] = {"threads": "1", "checkpoint_threshold": "64MiB", "enable_progress_bar": "false"}
 
 
-def _read_json(path: str, columns: tuple[tuple[str, str], ...]) -> str:
-    spec = ", ".join(f"{sql_string(name)}: {sql_string(kind)}" for name, kind in columns)
-    return (f"read_json({sql_string(path)}, format='newline_delimited', auto_detect=false,"
-            f" maximum_object_size={2 * DEFAULT_LIMITS.max_message_bytes}, columns={{{spec}}})")  # fmt: skip
+def _load_messages(con: duckdb.DuckDBPyConnection, path: Path, sha: str, batch_rows: int, scratch: str,
+                   on_routes: Callable[[int], object]) -> tuple[FileReport, Counts | None]:  # fmt: skip
+    """Verify one trace and, in the same pass, insert it from its message bytes inside the caller's
+    open transaction on `con` (`verifier.db_messages`): the verifier's report, and the counts of the
+    load when the report passes the file (None otherwise: the caller rolls back).
 
-
-def _insert_select(table: str, source: str) -> str:
-    return f"INSERT INTO {table} SELECT {', '.join(MESSAGE_COLUMNS[table])} FROM {source}"
-
-
-class _JsonLines:
-    """Messages of one topic, gathered for read_json as newline-delimited JSON in a scratch file."""
-
-    def __init__(self, path: str) -> None:
-        self.path = path
-        # Each message, then a line feed (written as they are: no joined copy).
-        self.parts: list[bytes] = []
-
-    def add(self, data: bytes) -> None:
-        # A raw line feed in valid JSON can only be whitespace between tokens (one in a string is
-        # escaped): a space keeps the message on one line.
-        self.parts.append(data.replace(b"\n", b" ") if b"\n" in data else data)
-        self.parts.append(b"\n")
-
-    def __len__(self) -> int:
-        return len(self.parts) // 2
-
-    def write(self) -> str:
-        """Write the messages gathered to the file, one a line, and forget them; returns its path."""
-        with open(self.path, "wb", buffering=1 << 20) as handle:
-            handle.writelines(self.parts)
-        self.parts = []
-        return self.path
-
-
-# The source of each table a batch of route messages fills (`town_routes`, read once by read_json).
-_FROM_ROUTES = (
-    ("routes", "town_routes"),
-    ("candidates", '(SELECT route_id, seq, "order", town_reversed_order, unnest(candidates) AS c FROM town_routes)'),
-    ("checks", "(SELECT route_id, seq, unnest(checks) AS k FROM town_routes)"),
-)
-
-
-class _MessageLoad:
-    """One verified file loaded from its message bytes (`_load_messages`)."""
-
-    def __init__(self, con: duckdb.DuckDBPyConnection, sha: str, folder: str,
-                 on_routes: Callable[[int], object]) -> None:  # fmt: skip
-        self.con, self.sha, self.on_routes = con, sha, on_routes
-        self.header: RunHeader | None = None
-        self.routes = _JsonLines(os.path.join(folder, "routes.ndjson"))
-        self.steps = _JsonLines(os.path.join(folder, "steps.ndjson"))
-        self.episodes = _Batch(sha, "")
-        self.episode_ids: set[str] = set()
-        self.counts = {"routes": 0, "steps": 0, "episodes": 0, "rows": 0, "records": 0}
-        # Messages and JSON bytes gathered since the last flush.
-        self.pending = self.size = 0
-
-    def add(self, message: ContainerMessage) -> None:
-        topic, data = message.topic, message.data
-        if topic in FOXGLOVE_SCHEMAS:
-            return  # optional Foxglove channels: for viewers, not the audit
-        if topic == TOPIC_ROUTE:
-            self.routes.add(data)
-        elif topic == TOPIC_STEP:
-            self.steps.add(data)
-        elif topic == TOPIC_EPISODE:
-            episode = Episode.model_validate_json(data, strict=True)
-            if episode.episode_id in self.episode_ids:
-                raise _NotVerbatim(f"episode {episode.episode_id} repeats")
-            self.episode_ids.add(episode.episode_id)
-            self.episodes.add_episode(episode)
-        elif topic == TOPIC_RUN and message.position == 0:
-            self.header = RunHeader.model_validate_json(data, strict=True)
-            self.episodes.run_id = self.header.run_id
-        elif topic != TOPIC_END or self.header is None:
-            raise _NotVerbatim(f"record {message.position} on {topic}")
-        if self.header is None:
-            raise _NotVerbatim("no run header first")
-        self.pending += 1
-        self.size += len(data)
-
-    def flush(self) -> None:
-        """Insert the messages gathered."""
-        con, counts, routes, steps = self.con, self.counts, self.routes, self.steps
-        assert self.header is not None
-        key = (self.sha, self.header.run_id)
-        if routes.parts:
-            n = len(routes)
-            con.execute('CREATE TEMP TABLE town_routes AS SELECT *, list_reverse("order") AS town_reversed_order'
-                        f" FROM {_read_json(routes.write(), ROUTE_JSON)}")  # fmt: skip
-            try:
-                for table, source in _FROM_ROUTES:
-                    counts["rows"] += _inserted(con.execute(_insert_select(table, source), key))
-            finally:
-                con.execute("DROP TABLE IF EXISTS town_routes")
-            counts["routes"] += n
-            self.on_routes(n)
-        if steps.parts:
-            n = len(steps)
-            source = _read_json(steps.write(), STEP_JSON)
-            counts["rows"] += _inserted(con.execute(_insert_select("steps", source), key))
-            counts["steps"] += n
-        rows = self.episodes.rows["episodes"]
-        if rows:
-            _insert(con, EPISODES, rows)
-            counts["rows"] += len(rows)
-            counts["episodes"] += len(rows)
-            rows.clear()
-            self.episodes.size = 0
-        counts["records"] += self.pending
-        self.pending = self.size = 0
-
-
-def _load_messages(con: duckdb.DuckDBPyConnection, path: Path, sha: str, batch_rows: int, report: FileReport,
-                   scratch: str, on_routes: Callable[[int], object]) -> Counts:  # fmt: skip
-    """Insert one verified trace from its message bytes inside the caller's open transaction on `con`.
-
-    Raises one of `_VERBATIM_ERRORS` for anything it cannot load as the validated records would;
-    the caller rolls back and loads the file with `_load_records`.
+    Raises one of `VERBATIM_ERRORS` for a verified file it cannot load as the validated records
+    would; the caller rolls back and loads the file with `_load_records`, the report made.
     """
     started = time.perf_counter()
     with tempfile.TemporaryDirectory(prefix="town-db-load-", dir=scratch) as folder:
-        load = _MessageLoad(con, sha, folder, on_routes)
-        for message in Container(path).messages():
-            load.add(message)
-            if load.pending >= batch_rows or load.size >= BATCH_BYTES:
-                load.flush()
-        if load.header is not None:
-            load.flush()
-    if load.header is None:
-        raise _NotVerbatim("no run header")
+        load = MessageLoad(con, sha, folder, batch_rows, on_routes)
+        report = check_file(path, sink=load)
+        if report.exit_code != EXIT_OK:
+            return report, None
+        try:
+            header = load.finish()
+        except VERBATIM_ERRORS as err:
+            raise _GiveBack(report) from err
     c = load.counts
     body = Counts(c["routes"], c["steps"], c["episodes"], c["rows"], c["records"], 0.0)
-    return _finish(con, path, sha, load.header, report, body, [], started)
+    return report, _finish(con, path, sha, header, report, body, [], started)
 
 
-def _inserted(cursor: duckdb.DuckDBPyConnection) -> int:
-    """The row count an INSERT reports."""
-    found = cursor.fetchone()
-    return int(found[0]) if found else 0
+class _GiveBack(Exception):
+    """The message path gives a verified file back to the records path, with the verifier's report."""
+
+    def __init__(self, report: FileReport) -> None:
+        super().__init__(report.path)
+        self.report = report
 
 
-def _rollback(con: duckdb.DuckDBPyConnection) -> None:
-    with contextlib.suppress(duckdb.TransactionException):  # a failed COMMIT has ended it already
-        con.rollback()
+def load_file(con: duckdb.DuckDBPyConnection, path: Path, sha: str, batch_rows: int, allow_invalid: bool,
+              scratch: str | None, on_routes: Callable[[int], object] | None = None) -> Counts:  # fmt: skip
+    """Verify one trace (`verifier.scan.check_file`) and load it in one transaction of its own on `con`.
 
-
-def load_file(con: duckdb.DuckDBPyConnection, path: Path, sha: str, batch_rows: int, report: FileReport,
-               allow_invalid: bool, scratch: str | None,
-               on_routes: Callable[[int], object] | None = None) -> Counts:  # fmt: skip
-    """Load one trace, with the verifier's `report` on it, in one transaction of its own on `con`.
-
-    A verified file is loaded from its message bytes; should that fail, or for any other file,
-    from its validated records (`_load_records`, whose errors this raises). Nothing of the file
-    stays in the database when this raises.
+    A file with a violation raises `RejectedTraceError` unless `allow_invalid`. A verified file is
+    loaded from its message bytes in the verifier's own pass; should that fail, or for any other
+    file, from its validated records (`_load_records`, whose errors this raises). Nothing of the
+    file stays in the database when this raises.
     """
-    if FROM_MESSAGES and report.exit_code == EXIT_OK:
+    report: FileReport | None = None
+    if FROM_MESSAGES:
         shown = 0
 
         def progress(n: int) -> None:
@@ -464,19 +268,31 @@ def load_file(con: duckdb.DuckDBPyConnection, path: Path, sha: str, batch_rows: 
 
         con.begin()
         try:
-            counts = _load_messages(con, path, sha, batch_rows, report, scratch or tempfile.gettempdir(), progress)
-            con.commit()
-            return counts
-        except _VERBATIM_ERRORS:
+            report, counts = _load_messages(con, path, sha, batch_rows, scratch or tempfile.gettempdir(), progress)
+            if counts is not None:
+                counts = checked_counts(con, str(path), sha, counts, allow_invalid)  # one identity, loaded once
+                con.commit()
+                return counts
+            _rollback(con)  # not verified: whatever went in during the pass goes
+        except _GiveBack as err:
             _rollback(con)
-            if on_routes is not None and shown:
-                on_routes(-shown)
+            report = err.report
+        except VERBATIM_ERRORS:  # before the report was made (a scratch folder it cannot write)
+            _rollback(con)
         except BaseException:
             _rollback(con)
             raise
+        if on_routes is not None and shown:
+            on_routes(-shown)
+    if report is None:
+        report = check_file(path)
+    refused = None if allow_invalid else refusal(report)
+    if refused is not None:
+        raise RejectedTraceError(str(path), *refused)
     con.begin()
     try:
         counts = _load_records(con, path, sha, batch_rows, report, allow_invalid, on_routes)
+        counts = checked_counts(con, str(path), sha, counts, allow_invalid)  # one identity, loaded once
         con.commit()
     except BaseException:
         _rollback(con)

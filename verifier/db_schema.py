@@ -123,6 +123,11 @@ ROUTE_JSON = (
     ("timings", "STRUCT(parse_ns BIGINT, encode_ns BIGINT, retrieve_ns BIGINT, score_ns BIGINT, check_ns BIGINT,"
                 " render_ns BIGINT)"),
 )  # fmt: skip
+# A route whose message repeats an earlier route's but for its head (`verifier.fast_route.split`) is
+# read as its head alone, numbered by the template it repeats (`verifier.db_messages`); the template's
+# own message carries its number too. No route has a field of that name (a Route has no extra field).
+TEMPLATE = "town_template"
+HEAD_JSON = ((TEMPLATE, "INTEGER"), *((n, k) for n, k in ROUTE_JSON if n in ("seq", "route_id", "input_id", "timings")))
 STEP_JSON = (
     ("seq", "BIGINT"), ("episode_id", "VARCHAR"), ("route_id", "VARCHAR"), ("t", "BIGINT"),
     ("prompt_sha256", "VARCHAR"), ("action", "DOUBLE[]"), ("state_sha256", "VARCHAR"), ("proprio", "DOUBLE[]"),
@@ -174,20 +179,28 @@ SELECT r.method, u.profile, r.state, count(DISTINCT r.file_sha256) AS files, cou
 FROM routes r JOIN runs u USING (file_sha256)
 GROUP BY r.method, u.profile, r.state
 ORDER BY r.method, u.profile, r.state""",
+    # The episodes the statistics count: one per arm (policy, method, profile) and initial state (suite, task,
+    # axis, cell, initial_state_sha256), the first by (run_id, episode_id), a verified one before an unverified
+    # one. A second run of one plan, or of an arm, repeats a deterministic episode's outcome: counting it would
+    # inflate n. An episode without an initial-state hash (a logged trial) is one per (run_id, episode_id).
+    "arm_episodes": """
+SELECT e.*, u.method, u.profile, u.verified, u.policy_id FROM episodes e JOIN runs u USING (file_sha256)
+QUALIFY row_number() OVER (
+  PARTITION BY u.policy_id, u.method, u.profile, e.suite, e.task, e.axis, e.cell, e.initial_state_sha256,
+    if(e.initial_state_sha256 IS NULL, e.run_id, NULL), if(e.initial_state_sha256 IS NULL, e.episode_id, NULL)
+  ORDER BY u.verified DESC, e.run_id, e.episode_id, e.file_sha256) = 1""",
     "sr_by_cell": """
-SELECT u.method, u.profile, e.suite, e.axis, e.cell, count(*) AS episodes, count(e.success) AS judged,
-  count(*) FILTER (WHERE e.success) AS successes,
-  count(*) FILTER (WHERE e.success) / nullif(count(e.success), 0) AS success_rate,
-  count(*) FILTER (WHERE NOT u.verified) AS unverified_episodes, u.policy_id
-FROM episodes e JOIN runs u USING (file_sha256)
-GROUP BY u.policy_id, u.method, u.profile, e.suite, e.axis, e.cell
-ORDER BY u.policy_id NULLS FIRST, u.method, u.profile, e.suite, e.axis, e.cell""",
+SELECT a.method, a.profile, a.suite, a.axis, a.cell, count(*) AS episodes, count(a.success) AS judged,
+  count(*) FILTER (WHERE a.success) AS successes,
+  count(*) FILTER (WHERE a.success) / nullif(count(a.success), 0) AS success_rate,
+  count(*) FILTER (WHERE NOT a.verified) AS unverified_episodes, a.policy_id
+FROM arm_episodes a
+GROUP BY a.policy_id, a.method, a.profile, a.suite, a.axis, a.cell
+ORDER BY a.policy_id NULLS FIRST, a.method, a.profile, a.suite, a.axis, a.cell""",
     # Arms are (method, profile) of one policy (runs.policy_id): two policies' episodes never pair. Each
     # unordered pair of arms appears once, lower arm first.
     "paired_outcomes": """
-WITH arm AS (
-  SELECT e.*, u.method, u.profile, u.verified, u.policy_id FROM episodes e JOIN runs u USING (file_sha256)
-  WHERE e.initial_state_sha256 IS NOT NULL)
+WITH arm AS (SELECT * FROM arm_episodes WHERE initial_state_sha256 IS NOT NULL)
 SELECT a.method AS method_a, a.profile AS profile_a, b.method AS method_b, b.profile AS profile_b,
   a.suite, a.task, a.axis, a.cell, a.initial_state_sha256, a.episode_id AS episode_a, b.episode_id AS episode_b,
   a.success AS success_a, b.success AS success_b, a.verified AS verified_a, b.verified AS verified_b, a.policy_id

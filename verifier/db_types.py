@@ -112,3 +112,23 @@ def one_line(err: BaseException) -> str:
 def sql_string(text: str) -> str:
     """`text` as an SQL string literal."""
     return "'" + text.replace("'", "''") + "'"
+
+
+@dataclass(frozen=True)
+class Counts:
+    """What loading one file inserted, and the verdict it was loaded with."""
+
+    routes: int
+    steps: int
+    episodes: int
+    rows: int
+    records: int
+    seconds: float
+    verified: bool = True
+    violations: int = 0
+    dropped: int = 0
+
+    def loaded(self, path: str, sha: str) -> LoadedFile:
+        """The `LoadedFile` these counts describe."""
+        return LoadedFile(path, sha, self.routes, self.steps, self.episodes, self.rows, self.seconds,
+                          verified=self.verified, violations=self.violations, dropped=self.dropped)  # fmt: skip

@@ -27,7 +27,7 @@ from schema.records import Episode, Step
 from tests.verifier.conftest import POLICY, Traces, libero_instructions
 from tests.verifier.tamper import truncate
 from town_core.interface import TownInterface
-from verifier import db, db_cli, db_load
+from verifier import db, db_cli, db_messages
 
 # The hand-built episode arms: (suite, axis) cells, and initial states per cell.
 CELLS = (("libero_spatial", "language"), ("libero_spatial", "camera"), ("libero_object", "language"))
@@ -350,7 +350,7 @@ def test_parallel_and_fallback_builds_hold_the_same_rows(sources: list[Path], au
     expected = dump(audit)
     assert dump(parallel) == expected
     # duckdb without the appender API: numpy column scans, typed from every value.
-    monkeypatch.setattr(db_load, "_HAS_APPENDER", False)
+    monkeypatch.setattr(db_messages, "_HAS_APPENDER", False)
     fallback = tmp_path / "fallback.duckdb"
     db.build(sources, fallback, progress=False, batch_rows=5000)
     assert dump(fallback) == expected

@@ -26,7 +26,7 @@ from schema.io import TraceWriter
 from tests.verifier.conftest import Traces
 from tests.verifier.tamper import Message, read_messages, write_messages
 from town_core.interface import TownInterface
-from verifier import db, db_load
+from verifier import db, db_load, db_messages
 from verifier.scan import check_file
 
 Dump = dict[str, list[str]]
@@ -219,15 +219,15 @@ def test_a_failure_halfway_leaves_nothing_of_the_first_attempt(traces: Traces, t
     honest = tmp_path / "honest.duckdb"
     db.build([traces.episode], honest, progress=False)
     flushes = []
-    original = db_load._MessageLoad.flush
+    original = db_messages.MessageLoad.flush
 
-    def second_flush_fails(self: db_load._MessageLoad) -> None:
+    def second_flush_fails(self: db_messages.MessageLoad) -> None:
         original(self)  # rows of the first batches are in the file's transaction by now
         flushes.append(1)
         if len(flushes) == 2:
             raise duckdb.InvalidInputException("injected")
 
-    monkeypatch.setattr(db_load._MessageLoad, "flush", second_flush_fails)
+    monkeypatch.setattr(db_messages.MessageLoad, "flush", second_flush_fails)
     monkeypatch.setattr(db, "BATCH_ROWS", 5)  # what `connect` batches by
     monkeypatch.setattr(tempfile, "tempdir", str(tmp_path / "scratch"))
     (tmp_path / "scratch").mkdir()
@@ -277,3 +277,104 @@ def test_the_load_settings_do_not_outlive_the_load(traces: Traces) -> None:
         fresh.close()
     with db.connect([traces.task_prior]) as con:  # loaded in memory, then handed to the caller's SQL
         assert con.execute(query).fetchone() == defaults
+
+
+# ---------------------------------------------------------------------------------------------
+# Repeated decisions: read as their heads, joined to the first route with the same bytes
+# ---------------------------------------------------------------------------------------------
+
+
+class Heads:
+    """How many route messages each flush of a build read whole and as heads alone (a spy)."""
+
+    def __init__(self, monkeypatch: pytest.MonkeyPatch) -> None:
+        self.whole: list[int] = []
+        self.heads: list[int] = []
+        original = db_messages.MessageLoad.flush
+
+        def spy(load: db_messages.MessageLoad) -> None:
+            self.whole.append(len(load.routes))
+            self.heads.append(len(load.heads))
+            original(load)
+
+        monkeypatch.setattr(db_messages.MessageLoad, "flush", spy)
+
+
+def _repeated_decisions(town: Callable[..., TownInterface], path: Path, run_id: str, rounds: int = 4) -> Path:
+    """A trace that resolves the same five instructions `rounds` times: equal bodies, their own heads."""
+    from tests.verifier.conftest import libero_instructions
+
+    interface = town(run_id=run_id)
+    with TraceWriter(path, interface.header) as writer:
+        for _ in range(rounds):
+            for text in libero_instructions()[:5]:
+                writer.write(interface.resolve(text).route)
+    return verified(path)
+
+
+@pytest.mark.parametrize("batch_rows", [db.BATCH_ROWS, 3], ids=["one-batch", "batches-of-3"])
+def test_repeated_decisions_are_parsed_once_and_load_the_same_rows(
+    town: Callable[..., TownInterface], tmp_path: Path, batch_rows: int, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    path = _repeated_decisions(town, tmp_path / "repeats.mcap", "repeats")
+    heads = Heads(monkeypatch)
+    fast, slow = both_ways([path], tmp_path, monkeypatch, batch_rows=batch_rows)
+    assert sum(heads.whole) == 5 and sum(heads.heads) == 15  # the first round whole, the rest as heads
+    assert fast == slow
+    # Every repeat keeps its own head: ids, seq and timings differ route by route.
+    found = db.query(tmp_path / "messages.duckdb", "SELECT count(DISTINCT route_id), count(DISTINCT seq),"
+                     " count(DISTINCT (instruction, parse_ns, encode_ns)) FROM routes")[1]  # fmt: skip
+    assert found == [(20, 20, 20)]
+
+
+def test_a_body_the_memo_may_not_key_is_read_whole(town: Callable[..., TownInterface], tmp_path: Path,
+                                                   monkeypatch: pytest.MonkeyPatch) -> None:  # fmt: skip
+    # A \u escape of a printable character could spell a head key: such a body is never a template.
+    def escaped(message: Message) -> bytes | None:
+        if message.topic != TOPIC_ROUTE or not isinstance(message.data, dict):
+            return None
+        data = compact(message.data)
+        return data.replace(b'"label":', b'"l\\u0061bel":', 1)
+
+    odd = verified(rewritten(_repeated_decisions(town, tmp_path / "repeats.mcap", "escaped"), tmp_path / "odd.mcap",
+                             escaped))  # fmt: skip
+    heads = Heads(monkeypatch)
+    spy = Paths(monkeypatch)
+    fast, slow = both_ways([odd], tmp_path, monkeypatch)
+    assert spy.records == [odd]  # the records-only build's
+    assert sum(heads.whole) == 20 and sum(heads.heads) == 0
+    assert fast == slow
+
+
+def test_a_file_given_back_leaves_no_template_behind(town: Callable[..., TownInterface], tmp_path: Path,
+                                                     monkeypatch: pytest.MonkeyPatch) -> None:  # fmt: skip
+    first = _repeated_decisions(town, tmp_path / "first.mcap", "first")
+    second = _repeated_decisions(town, tmp_path / "second.mcap", "second")
+    expected = tmp_path / "expected.duckdb"
+    db.build([first, second], expected, progress=False)
+    original = db_messages.MessageLoad.flush
+    failed = []
+
+    def the_first_fails(load: db_messages.MessageLoad) -> None:
+        original(load)  # its templates and repeats are in the file's transaction by now
+        assert load.header is not None
+        if load.header.run_id == "first" and not failed:
+            failed.append(load.counts["routes"])
+            raise duckdb.InvalidInputException("injected")
+
+    monkeypatch.setattr(db_messages.MessageLoad, "flush", the_first_fails)
+    heads = Heads(monkeypatch)
+    spy = Paths(monkeypatch)
+    out = tmp_path / "a.duckdb"
+    db.build([first, second], out, progress=False)
+    assert failed == [20] and spy.records == [first]  # the second file read its repeats as heads again
+    assert heads.heads == [15, 15]
+    assert dump(out) == dump(expected)
+
+
+def test_a_repeat_takes_exactly_the_head_fields_from_its_own_message() -> None:
+    from verifier import fast_route
+
+    taken = {name for name, _ in db.HEAD_JSON} - {db.TEMPLATE}
+    assert taken == set(fast_route.HEAD_FIELDS) - {"kind"}  # kind is no column
+    assert db.TEMPLATE not in {name for name, _ in db.ROUTE_JSON}
