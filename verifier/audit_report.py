@@ -125,6 +125,24 @@ def verification_blocks(con: duckdb.DuckDBPyConnection) -> list[Block]:
     return blocks
 
 
+def _counted(con: duckdb.DuckDBPyConnection) -> str:
+    """The episodes the statistics count (`arm_episodes`), or, in a database made before that view, every one."""
+    found = con.execute("SELECT count(*) FROM duckdb_views() WHERE view_name = 'arm_episodes'").fetchone()
+    return "arm_episodes" if found and found[0] else "(SELECT * FROM episodes JOIN runs USING (file_sha256))"
+
+
+def repeat_blocks(con: duckdb.DuckDBPyConnection) -> list[Block]:
+    """How many episodes the statistics leave out as repeats of an arm on one initial state (`arm_episodes`)."""
+    row = _fetch(con, f"SELECT (SELECT count(*) FROM episodes) AS n, (SELECT count(*) FROM {_counted(con)}) AS k")[0]
+    n, left_out = int(row["n"]), int(row["n"]) - int(row["k"])
+    if not left_out:
+        return [_para("No episode repeats an arm on one initial state: every episode is counted.")] if n else []
+    return [_para(f"{left_out} of {n} episode(s) left out of every success rate and paired comparison below as "
+                  "repeats of an arm on one initial state (a second run of one plan or of an arm: a deterministic "
+                  "rerun repeats its outcome, and counting it again would inflate n); each arm counts one episode "
+                  "per initial state, the first by (run_id, episode_id) (view arm_episodes).")]  # fmt: skip
+
+
 def route_audit_blocks(con: duckdb.DuckDBPyConnection, out: Path) -> list[Block]:
     """The route audit: states per method and profile, exact-Base restorations, signatures."""
     rows = _fetch(con, "SELECT * FROM route_audit")
@@ -206,10 +224,10 @@ def unpaired_blocks(con: duckdb.DuckDBPyConnection) -> list[Block]:
     scene and over all scenes with Wilson intervals and the two-sided Fisher exact test, as the
     paper's PiPER table does.
     """
-    rows = _fetch(con, """
-        SELECT u.method, u.profile, coalesce(e.suite, '-') AS suite, count(*) AS n,
+    rows = _fetch(con, f"""
+        SELECT e.method, e.profile, coalesce(e.suite, '-') AS suite, count(*) AS n,
                count(*) FILTER (WHERE e.success) AS k
-        FROM episodes e JOIN runs u USING (file_sha256)
+        FROM {_counted(con)} e
         WHERE e.initial_state_sha256 IS NULL AND e.success IS NOT NULL
         GROUP BY ALL""")
     if not rows:
@@ -244,6 +262,14 @@ def unpaired_blocks(con: duckdb.DuckDBPyConnection) -> list[Block]:
               "Fisher exact test."),
         _table(("scene", "A", "SR A % [Wilson 95%]", "B", "SR B % [Wilson 95%]", "B - A", "Fisher p"), table),
     ]  # fmt: skip
+
+
+def unmatched_blocks(con: duckdb.DuckDBPyConnection) -> list[Block]:
+    """Per pair of arms, the episodes without a partner on the same initial state (`verifier.unmatched`)."""
+    from verifier import unmatched
+
+    rows = unmatched.unmatched_rows(con, _counted(con))
+    return [_heading(unmatched.HEADING), _para(unmatched.NOTE), _table(unmatched.HEADER, rows)] if rows else []
 
 
 def _pairs(con: duckdb.DuckDBPyConnection, policy: str | None) -> list[dict[str, Any]]:
@@ -456,6 +482,7 @@ def write_report(sources: Sequence[str], out: Path, *, force: bool = False,
 def _report_blocks(sources: Sequence[str], out: Path, allow_invalid: bool) -> list[Block]:
     """The report's blocks; the plots are written into `out`."""
     from verifier.db import build, is_database
+    from verifier.db_guard import open_audit
 
     with tempfile.TemporaryDirectory() as scratch:
         if len(sources) == 1 and Path(sources[0]).is_file() and is_database(sources[0]):
@@ -463,7 +490,8 @@ def _report_blocks(sources: Sequence[str], out: Path, allow_invalid: bool) -> li
         else:
             db = Path(scratch) / "audit.duckdb"
             build(list(sources), db, progress=False, allow_invalid=allow_invalid)
-        con = duckdb.connect(str(db), read_only=True)
+        # Checked, without file access, town's views shadowing any stored in the file (`verifier.db_guard`).
+        con = open_audit(str(db))
         try:
             totals = _fetch(con, "SELECT count(*) AS files, sum(routes) AS routes, sum(episodes) AS episodes "
                                  "FROM runs")[0]  # fmt: skip
@@ -472,6 +500,7 @@ def _report_blocks(sources: Sequence[str], out: Path, allow_invalid: bool) -> li
                 _para(f"{totals['files']} trace file(s), {totals['routes'] or 0} routes, "
                       f"{totals['episodes'] or 0} episodes. Sources: {', '.join(sources)}."),  # fmt: skip
                 *verification_blocks(con),
+                *repeat_blocks(con),
                 *route_audit_blocks(con, out),
             ]
             policies = episode_policies(con)
@@ -479,6 +508,7 @@ def _report_blocks(sources: Sequence[str], out: Path, allow_invalid: bool) -> li
                 blocks += panel_blocks(con, out, policies)
             else:
                 blocks += [*success_blocks(con, out), *paired_blocks(con, out)]
+            blocks += unmatched_blocks(con)
             blocks += unpaired_blocks(con)
         finally:
             con.close()

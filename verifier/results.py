@@ -14,6 +14,7 @@ from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
+from schema.hashing import sha256_file
 from schema.outputs import StagedFile, write_text
 
 EXIT_OK, EXIT_VIOLATION, EXIT_MALFORMED = 0, 1, 2
@@ -58,6 +59,9 @@ class FileReport:
     tallies: dict[str, Tally] = field(default_factory=dict)
     # (run id, route prefix, first, last route number) of a numbered file (not `routes_copied`): `tile_routes`.
     route_span: tuple[str, str, int, int] | None = None
+    # A1 with trusted keys, the file's signature verified: (run id, shard, every shard of the run it names or
+    # None), for `verifier.signatures.check_run_shards` across files.
+    signed_run: tuple[str, int, tuple[int, ...] | None] | None = None
 
     def tally(self, property_id: str) -> Tally:
         """The tally of one property (created empty on first use)."""
@@ -97,22 +101,44 @@ class FileReport:
 def tile_routes(reports: Sequence[FileReport]) -> None:
     """S1 across files: the files of one run and route prefix, checked together, number their routes without a gap
     or an overlap from the lowest first route (a file with its leading routes removed and `first_route` moved
-    past them is noticed when the file before it is checked too). Each finding goes to the later file; files with
-    the same span are taken for copies of one file."""
+    past them is noticed when the file before it is checked too). Each finding goes to the later file. Files with
+    the same span are copies of one file only when their bytes are (same SHA-256): compared once; a file with the
+    same span and other bytes holds the same routes as another (an edited copy, or two runs of one plan)."""
     runs: dict[tuple[str, str], list[tuple[int, int, FileReport]]] = {}
     for report in reports:
         if report.route_span is not None:
             run_id, prefix, first, last = report.route_span
             runs.setdefault((run_id, prefix), []).append((first, last, report))
-    for (_, prefix), found in runs.items():
-        # Files with the same span are copies of one file (a trace beside an edited copy): compared once.
-        files = sorted({(f, last): (f, last, r) for f, last, r in reversed(found)}.values(), key=lambda f: f[:2])
-        for (_, last, before), (first, _, report) in zip(files, files[1:], strict=False):
+    for (run_id, prefix), found in runs.items():
+        files: dict[tuple[int, int], tuple[int, int, FileReport]] = {}
+        for first, last, report in found:
+            copied = files.get((first, last))
+            if copied is None:
+                files[(first, last)] = (first, last, report)
+            elif not _same_bytes(copied[2].path, report.path):
+                report.add("S1", f"{prefix}-{first:06d}", f"holds the same routes of run {run_id} "
+                           f"({prefix}-{first:06d} to {prefix}-{last:06d}) as {copied[2].path}, with other bytes: "
+                           f"an edited copy, or {_TWO_RUNS}")  # fmt: skip
+        spans = sorted(files.values(), key=lambda f: f[:2])
+        for (_, last, before), (first, _, report) in zip(spans, spans[1:], strict=False):
             if first == last + 1:
                 continue
-            what = "routes removed between the files" if first > last + 1 else "the files overlap"
+            gap = first > last + 1
+            what = "routes removed between the files" if gap else f"the files overlap: an edited file, or {_TWO_RUNS}"
             report.add("S1", f"{prefix}-{first:06d}", f"route ids of {prefix} run to {prefix}-{last:06d} in "
                        f"{before.path}, and this file starts at {prefix}-{first:06d}: {what}")  # fmt: skip
+
+
+# What a collision of two honest runs' route ids means (run ids derive from the plan, not the job count).
+_TWO_RUNS = "two runs of one plan checked together (run ids derive from the plan, not from --jobs)? verify them apart"
+
+
+def _same_bytes(a: str, b: str) -> bool:
+    """Whether two files hold the same bytes (SHA-256); an unreadable file is no copy."""
+    try:
+        return a == b or sha256_file(a) == sha256_file(b)
+    except OSError:
+        return False
 
 
 def overall_exit(reports: Sequence[FileReport]) -> int:

@@ -37,8 +37,9 @@ def _trials(town: TownInterface, path: Path, successes: int, n: int) -> Path:
 def test_logged_trials_get_wilson_intervals_and_the_two_sided_fisher_test(
         make_town: Callable[..., TownInterface], tmp_path: Path) -> None:  # fmt: skip
     # The paper's physical study: 79/150 (Base) against 118/150 (TOWN-VLA), p = 3.16e-06.
-    _trials(make_town(method="base", renderer="pi05"), tmp_path / "base.mcap", 79, 150)
-    _trials(make_town(method="town", renderer="pi05"), tmp_path / "town.mcap", 118, 150)
+    # Two runs, two run ids (as every interface draws its own): one run id's episode is loaded once.
+    _trials(make_town(method="base", renderer="pi05", run_id="piper-base"), tmp_path / "base.mcap", 79, 150)
+    _trials(make_town(method="town", renderer="pi05", run_id="piper-town"), tmp_path / "town.mcap", 118, 150)
     write_report([str(tmp_path / "base.mcap"), str(tmp_path / "town.mcap")], tmp_path / "report")
     text = (tmp_path / "report/report.md").read_text(encoding="utf-8")
     section = text[text.index("## Logged trials by scene (unpaired)"):]

@@ -117,7 +117,9 @@ def test_junit_has_a_failure_for_the_violated_property(main: Main, traces: Trace
     failed = {
         case.get("name"): case.find("failure") for case in bad.iter("testcase") if case.find("failure") is not None
     }
-    assert set(failed) == {"I1"} and bad.get("failures") == "1"
+    # Checked beside the file it was edited from (the same routes, other bytes), it is an S1 finding too.
+    assert set(failed) == {"S1", "I1"} and bad.get("failures") == "2"
+    assert "with other bytes: an edited copy" in (failed["S1"].text or "")  # type: ignore[union-attr]
     failure = failed["I1"]
     assert failure is not None and tampered.route_id is not None and tampered.route_id in (failure.text or "")
     assert int(bad.get("tests", "0")) >= 7
