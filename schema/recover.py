@@ -11,6 +11,11 @@ refused (`RecoveryRefusedError`, exit 2) unless the caller asks to `salvage` the
 the damage. Either way the new `trace_end` says so (`recovery`: "recovered" or "salvaged", and
 the damaged file's SHA-256), and `town verify` reports it: a rewritten trace never passes for one
 its writer closed.
+
+The writer stamps `seq` afresh, so a record whose `seq` is not its position (records removed,
+duplicated or reordered before it: S1's only evidence in a file without its `trace_end`) is damage
+inside the file too: refused without `salvage`, and with it the prefix before that record is kept
+and the result marked "salvaged". `seq` is never restamped over a gap.
 """
 
 from __future__ import annotations
@@ -41,6 +46,8 @@ class Recovery:
     damage: str | None
     # "recovered" (cut at its end) or "salvaged" (damaged inside, the prefix kept); None when complete.
     mode: str | None = None
+    # True when the damage is a record out of place (a `seq` gap): it and every record after it were dropped.
+    seq_gap: bool = False
 
 
 class RecoveryRefusedError(TraceError):
@@ -64,7 +71,7 @@ def recover_trace(src: StrPath, dst: StrPath, *, force: bool = False, salvage: b
     # that the rewrite keeps the Foxglove messages and every log time (the episode's own clock).
     messages: list[tuple[ContainerMessage, Record | None]] = []
     damage: str | None = None
-    mode = "recovered"
+    mode, seq_gap = "recovered", False
     try:
         for record in iter_trace(src, on_message=lambda message, record: messages.append((message, record))):
             if isinstance(record, RunHeader):
@@ -80,6 +87,16 @@ def recover_trace(src: StrPath, dst: StrPath, *, force: bool = False, salvage: b
         damage = str(err)
         mode = "recovered" if isinstance(err, TraceTruncatedError) else "salvaged"
     assert header is not None  # iter_trace raises unless the first record is the header
+    if damage is not None:
+        gap = _out_of_place(os.fspath(src), messages)
+        if gap is not None:  # before the cut: the seq evidence would be restamped away
+            index, out_of_place = gap
+            if not salvage:
+                problem = f"{out_of_place.problem}; pass --salvage to keep the records before it"
+                raise RecoveryRefusedError(out_of_place.path, out_of_place.where, problem)
+            del messages[index:]
+            body = [r for _, r in messages if isinstance(r, Route | Step | Episode)]
+            damage, mode, seq_gap = str(out_of_place), "salvaged", True
     counts = (sum(isinstance(r, Route) for r in body), sum(isinstance(r, Step) for r in body),
               sum(isinstance(r, Episode) for r in body))  # fmt: skip
     if damage is None:
@@ -93,4 +110,22 @@ def recover_trace(src: StrPath, dst: StrPath, *, force: bool = False, salvage: b
             elif isinstance(kept, Route | Step | Episode):
                 writer.write(kept, log_time_ns=message.log_time)
         writer.close(recovery=mode, recovered_from_sha256=digest)
-    return Recovery(os.fspath(dst), *counts, damage=damage, mode=mode)
+    return Recovery(os.fspath(dst), *counts, damage=damage, mode=mode, seq_gap=seq_gap)
+
+
+def _out_of_place(src: str, messages: list[tuple[ContainerMessage, Record | None]]) -> tuple[int, TraceError] | None:
+    """The index (in `messages`) of the first record whose `seq` (or MCAP sequence) is not its position
+    among the records (header 0; Foxglove messages take none), with the reason; None when every one is."""
+    position = 0
+    for index, (message, record) in enumerate(messages):
+        if record is None:
+            continue
+        if record.seq != position or message.sequence != position:
+            where = f"record {message.position} ({message.topic}, seq {record.seq})"
+            problem = (f"seq {record.seq} where record {position} belongs: records removed, duplicated or "
+                       f"reordered before it (recovering would restamp seq over the gap)")  # fmt: skip
+            if position == 0:
+                raise RecoveryRefusedError(src, where, f"{problem}; the run header is out of place, nothing to keep")
+            return index, TraceError(src, where, problem)
+        position += 1
+    return None

@@ -35,11 +35,12 @@ from typing import Any, BinaryIO, Final, Literal
 from cryptography.exceptions import InvalidSignature
 from cryptography.hazmat.primitives import serialization
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey, Ed25519PublicKey
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from schema.errors import DataError, UsageError
 from schema.hashing import canonical_json, sha256_file
 from schema.jsonsafe import nesting_problem
+from schema.outputs import OutputError
 from schema.records import RunHeader, Sha256
 
 PAYLOAD_TYPE = "application/vnd.in-toto+json"
@@ -180,6 +181,21 @@ class Predicate(_Strict):
 
     run: RunIdentity
     verification: VerifyResult
+    # Every shard index of the run (`run.run_id`) signed with this one, ascending, `run.shard` among them;
+    # their number is the run's shard count. With trusted keys the verifier wants each of them among the
+    # files it checks (A1). None in a statement signed before town recorded it (verified as before, noted).
+    run_shards: tuple[int, ...] | None = None
+
+    @model_validator(mode="after")
+    def _shards_name_this_one(self) -> Predicate:
+        shards = self.run_shards
+        if shards is None:
+            return self
+        if not shards or any(k < 0 for k in shards) or list(shards) != sorted(set(shards)):
+            raise ValueError(f"run_shards {list(shards)}: expected distinct shard indices (>= 0), ascending")
+        if self.run.shard not in shards:
+            raise ValueError(f"run_shards {list(shards)} leave out this trace's own shard {self.run.shard}")
+        return self
 
 
 class Statement(_Strict):
@@ -196,15 +212,36 @@ class Statement(_Strict):
         return canonical_json(self.model_dump(mode="json", by_alias=True))
 
 
-def statement_for(trace: str | os.PathLike[str], digest: str, header: RunHeader, result: VerifyResult) -> Statement:
-    """The statement over the trace file `trace` whose whole-file SHA-256 is `digest`."""
+def statement_for(trace: str | os.PathLike[str], digest: str, header: RunHeader, result: VerifyResult,
+                  run_shards: Iterable[int] | None = None) -> Statement:  # fmt: skip
+    """The statement over the trace file `trace` whose whole-file SHA-256 is `digest`; `run_shards`: every
+    shard of its run signed with it (None: not recorded, as in statements signed before the field)."""
     subject = Subject(name=Path(trace).name, digest=Digest(sha256=digest))
-    return Statement(subject=(subject,), predicate=Predicate(run=RunIdentity.of(header), verification=result))
+    shards = None if run_shards is None else tuple(sorted(set(run_shards)))
+    predicate = Predicate(run=RunIdentity.of(header), verification=result, run_shards=shards)
+    return Statement(subject=(subject,), predicate=predicate)
 
 
 def signature_path(trace: str | os.PathLike[str]) -> Path:
     """Where the signature of `trace` lives: `TRACE.sig.json` beside it."""
     return Path(os.fspath(trace) + SIGNATURE_SUFFIX)
+
+
+def drop_signature(trace: str | os.PathLike[str]) -> None:
+    """Remove the signature file of `trace`, if there is one: called by every writer that replaces a trace,
+    just before the new bytes are renamed over the old ones (a signature must never sit beside bytes it
+    does not sign). A folder at that name is left for the verifier to report; one that cannot be removed
+    is an `OutputError`, raised before the trace is replaced."""
+    sig = signature_path(trace)
+    if not os.path.lexists(sig) or sig.is_dir():
+        return
+    try:
+        sig.unlink()
+    except FileNotFoundError:
+        return
+    except OSError as err:
+        problem = f"cannot remove the signature of the trace being replaced: {err.strerror or err}"
+        raise OutputError(sig, problem) from err
 
 
 # ---------------------------------------------------------------------------------------------
@@ -522,6 +559,7 @@ __all__ = [
     "VerifyResult",
     "check_signatures",
     "check_subject",
+    "drop_signature",
     "envelope_text",
     "keyid_of",
     "load_public_key",

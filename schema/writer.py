@@ -215,6 +215,14 @@ class TraceWriter:
             self._output.abort()
             raise
         self._closed = True
+        if self._output.staged is not None:  # replacing a trace: its signature signs the old bytes
+            from schema.signing import drop_signature
+
+            try:
+                drop_signature(self._output.dest)
+            except BaseException:
+                self._output.abort()
+                raise
         self._output.commit()
         return end
 

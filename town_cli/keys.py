@@ -13,7 +13,7 @@ from __future__ import annotations
 import argparse
 import os
 import secrets
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -23,7 +23,8 @@ from schema.errors import DataError
 from schema.outputs import PARTIAL_SUFFIX, OutputError, check_file_output, distinct_outputs, publish, write_text
 
 if TYPE_CHECKING:
-    from schema.signing import SigningKey, Statement
+    from schema.records import RunHeader
+    from schema.signing import SigningKey, Statement, VerifyResult
 
 
 class UnsignableTraceError(DataError):
@@ -108,12 +109,27 @@ def add_sign_option(p: argparse.ArgumentParser) -> None:
                    help="after writing, verify and sign each trace with this private key (TRACE.sig.json)")  # fmt: skip
 
 
-def _statement(trace: Path, *, allow_violations: bool) -> Statement:
-    """The statement over `trace`, from its verify result and its run header (UnsignableTraceError)."""
+@dataclass(frozen=True)
+class _Checked:
+    """A trace verified for signing: its bytes' SHA-256, its run header, the verify result to sign."""
+
+    trace: Path
+    digest: str
+    header: RunHeader
+    result: VerifyResult
+
+    def statement(self, run_shards: Iterable[int]) -> Statement:
+        """The statement over the trace, naming every shard of its run signed with it."""
+        from schema.signing import statement_for
+
+        return statement_for(self.trace, self.digest, self.header, self.result, run_shards)
+
+
+def _checked(trace: Path, *, allow_violations: bool) -> _Checked:
+    """`trace` verified, with its run header (UnsignableTraceError)."""
     from schema.hashing import sha256_file
     from schema.io import iter_trace
     from schema.records import RunHeader
-    from schema.signing import statement_for
     from verifier.scan import check_file
     from verifier.signatures import signed_result
 
@@ -133,7 +149,15 @@ def _statement(trace: Path, *, allow_violations: bool) -> Statement:
     header = RunHeader.model_validate_json(first_raw.payload, strict=True)
     if sha256_file(trace) != digest:
         raise UnsignableTraceError(name, "the file changed while it was being verified")
-    return statement_for(trace, digest, header, signed_result(report, allow_violations=allow_violations))
+    return _Checked(trace, digest, header, signed_result(report, allow_violations=allow_violations))
+
+
+def run_shards(checked: Sequence[_Checked]) -> dict[str, list[int]]:
+    """Per run id, the shards of that run among the traces signed together (what each statement names)."""
+    shards: dict[str, set[int]] = {}
+    for c in checked:
+        shards.setdefault(c.header.run_id, set()).add(c.header.shard)
+    return {run_id: sorted(found) for run_id, found in shards.items()}
 
 
 def check_signature_outputs(traces: Sequence[Path], key: SigningKey, *, force: bool) -> list[Path]:
@@ -151,14 +175,18 @@ def sign_traces(traces: Sequence[Path], key: SigningKey, *, force: bool,
                 allow_violations: bool = False) -> list[SignedTrace]:  # fmt: skip
     """Verify every trace, then write `TRACE.sig.json` beside each (atomically, `schema.outputs`).
 
-    Nothing is written unless every trace can be signed: a malformed trace, one with violations
-    (without `allow_violations`) or one that changes while it is verified raises
-    UnsignableTraceError (exit 2) first.
+    Each statement names the shards of its run among `traces` (`Predicate.run_shards`): sign every
+    shard of a run together (`town eval --sign` does), and `town verify --trusted-key` then wants
+    each of them among the files it checks. Nothing is written unless every trace can be signed: a
+    malformed trace, one with violations (without `allow_violations`) or one that changes while it
+    is verified raises UnsignableTraceError (exit 2) first.
     """
     from schema.signing import envelope_text, sign_statement
 
     sigs = check_signature_outputs(traces, key, force=force)
-    statements = [_statement(t, allow_violations=allow_violations) for t in traces]
+    checked = [_checked(t, allow_violations=allow_violations) for t in traces]
+    shards = run_shards(checked)
+    statements = [c.statement(shards[c.header.run_id]) for c in checked]
     signed = []
     for trace, sig, statement in zip(traces, sigs, statements, strict=True):
         write_text(sig, envelope_text(sign_statement(statement, key)), force=force, inputs=(*traces, key.path))

@@ -36,5 +36,6 @@ def run(args: argparse.Namespace) -> int:
     if result.damage is None:
         print(f"{src} is complete ({kept}); nothing to recover")
     else:
-        print(f"{result.mode} {kept} -> {result.out}\n  dropped after: {result.damage}")
+        dropped = "dropped from (a seq gap)" if result.seq_gap else "dropped after"
+        print(f"{result.mode} {kept} -> {result.out}\n  {dropped}: {result.damage}")
     return EXIT_OK

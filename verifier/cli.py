@@ -131,6 +131,10 @@ def run(args: argparse.Namespace) -> int:
                                checkpoint=args.checkpoint, manifest=args.manifest, trusted=trusted,
                                require_signature=args.require_signature, limits=_limits(args)))  # fmt: skip
     tile_routes(reports)  # S1 over the files of one run: their route ids tile
+    if trusted is not None:
+        from verifier.signatures import check_run_shards
+
+        check_run_shards(reports)  # A1 over the files of one signed run: every shard it names is here
     print(render_table(reports))
     if args.json == "-":
         import json

@@ -6,13 +6,15 @@ the SHA-256 of all its bytes, and whose signed verify result is the one `town ve
 today. Every failure is one A1 violation (exit 1) naming the signature file; a missing signature
 file is one only with `--require-signature`. The file is hashed before and after the catalogue
 runs, so that a file replaced while it was being checked is not vouched for by the signature of
-the bytes found afterwards.
+the bytes found afterwards. Across the files checked together (`check_run_shards`), every shard a
+verified statement names for its run must be there with a verified signature of its own; a
+statement signed before it named them is verified as before, with a warning.
 """
 
 from __future__ import annotations
 
 import os
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from importlib.metadata import PackageNotFoundError, version
 
 from schema.constants import DISTRIBUTION
@@ -82,9 +84,15 @@ def check_signature(report: FileReport, trusted: TrustedKeys, digest: str | None
     except SignatureError as err:
         report.add(A1, None, str(err))
         return
-    reason = disagreement(verified.statement.predicate.verification, report)
+    predicate = verified.statement.predicate
+    report.signed_run = (predicate.run.run_id, predicate.run.shard, predicate.run_shards)
+    reason = disagreement(predicate.verification, report)
     if reason is not None:
         report.add(A1, None, f"{sig}: {reason}")
+    if predicate.run_shards is None:  # an older statement: verified as before, and said so
+        report.add(A1, None, f"{sig}: signed before town recorded a run's shards: a missing shard of run "
+                             f"{predicate.run.run_id} cannot be noticed (sign the run's traces again with town sign "
+                             "--force)", warning=True)  # fmt: skip
 
 
 def _digest(path: str) -> str | None:
@@ -107,4 +115,28 @@ def check_signed(path: str, trusted: TrustedKeys, require: bool, check: Callable
     return report
 
 
-__all__ = ["A1", "ON_DEMAND", "check_signature", "check_signed", "disagreement", "signed_result", "verifier_version"]
+def check_run_shards(reports: Sequence[FileReport]) -> None:
+    """A1 across files: every shard a verified signature names for its run (`Predicate.run_shards`) must be
+    among the files checked, with a verified signature of its own. A missing one is a violation of the
+    first file whose signature names it (so a signed run cannot lose a whole shard, trace and signature)."""
+    present: dict[str, set[int]] = {}
+    # run id -> shard -> the first file whose signature names it (and that file's own shard and list).
+    wanted: dict[str, dict[int, tuple[FileReport, int, tuple[int, ...]]]] = {}
+    for report in reports:
+        if report.signed_run is None:
+            continue
+        run_id, shard, shards = report.signed_run
+        present.setdefault(run_id, set()).add(shard)
+        for k in shards or ():
+            wanted.setdefault(run_id, {}).setdefault(k, (report, shard, shards or ()))
+    for run_id, named in wanted.items():
+        for k, (report, shard, shards) in sorted(named.items()):
+            if k not in present[run_id]:
+                listed = ", ".join(map(str, shards))
+                report.add(A1, None, f"{signature_path(report.path)}: signs shard {shard} of run {run_id}, whose "
+                                     f"shards are {listed}; shard {k} is not among the files checked (none with a "
+                                     "verified signature of it): a shard of a signed run is missing")  # fmt: skip
+
+
+__all__ = ["A1", "ON_DEMAND", "check_run_shards", "check_signature", "check_signed", "disagreement", "signed_result",
+           "verifier_version"]  # fmt: skip

@@ -258,6 +258,39 @@ def test_other_bytes_and_other_names(tmp_path: Path, key: SigningKey) -> None:
         verify_signature_file(signature_path(twin), twin, _trusted(key))
 
 
+def _signed_payload(trace: Path, key: SigningKey, change: Callable[[Json], object]) -> None:
+    """Replace the statement of `trace`'s signature by an edited one, signed again by `key`."""
+    statement: Json = json.loads(base64.b64decode(_envelope(trace)["payload"]))
+    change(statement)
+    payload = json.dumps(statement).encode()
+    sig = base64.b64encode(key.key.sign(pae(PAYLOAD_TYPE, payload))).decode()
+    _rewrite(trace, lambda e: e.update(payload=base64.b64encode(payload).decode(),
+                                       signatures=[{"keyid": key.keyid, "sig": sig}]))  # fmt: skip
+
+
+def test_the_statement_names_the_shards_of_its_run(tmp_path: Path, key: SigningKey) -> None:
+    trace = tmp_path / "run.mcap"
+    trace.write_bytes(b"trace bytes\n")
+    statement = statement_for(trace, sha256_file(trace), make_header(), RESULT, run_shards=[1, 0, 1])
+    signature_path(trace).write_text(envelope_text(sign_statement(statement, key)), encoding="utf-8")
+    verified = verify_signature_file(signature_path(trace), trace, _trusted(key))
+    assert verified.statement.predicate.run_shards == (0, 1)
+    assert json.loads(base64.b64decode(_envelope(trace)["payload"]))["predicate"]["run_shards"] == [0, 1]
+    # Older statements have no such field: read as None.
+    _signed_payload(trace, key, lambda st: st["predicate"].pop("run_shards"))
+    assert verify_signature_file(signature_path(trace), trace, _trusted(key)).statement.predicate.run_shards is None
+
+
+@pytest.mark.parametrize("shards", [[], [1], [1, 0], [0, 0], [-1, 0], [True], ["0"], 2])
+def test_run_shards_that_leave_out_the_trace_or_are_not_shard_indices(tmp_path: Path, key: SigningKey,
+                                                                      shards: object) -> None:  # fmt: skip
+    trace = _signed(tmp_path, key)  # make_header(): shard 0
+    _signed_payload(trace, key, lambda st: st["predicate"].update(run_shards=shards))
+    with pytest.raises(SignatureFormatError, match="payload: field 'predicate") as caught:
+        verify_signature_file(signature_path(trace), trace, _trusted(key))
+    _assert_one_line(caught.value, signature_path(trace))
+
+
 # ---------------------------------------------------------------------------------------------
 # Keys
 # ---------------------------------------------------------------------------------------------
