@@ -15,7 +15,9 @@ class Divergence:
 
     # Control step (0-based); -1 for a difference before the first step (initial state).
     t: int
-    # "prompt", "initial_state", "state", "proprio", "action", "steps" or "success".
+    # Before the first step (simulated episodes, `replay.sim_checks`): "suite", "cell", "instruction", "seed",
+    # "run_seed", "scene", "perturbation", "initial_state"; at a step: "steps" (a missing step, one past the
+    # task's budget), "prompt", "state", "proprio", "action"; after the last: "steps" or "success".
     quantity: str
     # One line: what was logged, what the replay found.
     detail: str

@@ -154,6 +154,8 @@ class WorkItem:
     task: str
     seed: int
     instruction: str
+    # The episode's index within its cell: with the run seed, what its seed derives from (`episode_seed`).
+    cell_index: int = 0
 
     @property
     def episode_id(self) -> str:
@@ -185,7 +187,7 @@ def plan(config: EvalConfig) -> list[WorkItem]:
                 task = family[(a + i) % len(family)]
                 seed = episode_seed(config.seed, suite, axis, i)
                 instruction = rewrite(task.instruction, seed) if axis == "language" else task.instruction
-                items.append(WorkItem(len(items), suite, axis, task.name, seed, instruction))
+                items.append(WorkItem(len(items), suite, axis, task.name, seed, instruction, i))
     return items
 
 
@@ -320,6 +322,11 @@ def _install(out: Path, work: Path, old: list[Path], result: EvalResult, config:
     """Move a finished run's traces from `work` into `out` (see `run_eval`) and write summary.json last."""
     if work != out:
         (out / SUMMARY_NAME).unlink(missing_ok=True)  # first: no summary may describe a mix of runs
+        from schema.signing import drop_signature
+
+        for path in old:  # then the old traces' signatures: none may sit beside bytes it does not sign
+            if path.suffix == ".mcap":
+                drop_signature(path)
         moved = []
         for trace in result.traces:
             os.replace(trace, out / trace.name)
@@ -406,7 +413,8 @@ def run_shard(
                     episode = recorder.start(item.instruction, episode_id=item.episode_id, suite=item.suite,
                                              task=item.task, axis=item.axis, cell=item.cell,
                                              seed=item.seed)  # fmt: skip
-                    record = run_episode(env, episode, task.max_steps, image_every=config.images)
+                    record = run_episode(env, episode, task.max_steps, image_every=config.images,
+                                         run_seed=config.seed, cell_index=item.cell_index)  # fmt: skip
                     done(method, item.suite, item.axis, bool(record.success), spec)
             finally:
                 env.close()

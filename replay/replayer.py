@@ -1,12 +1,14 @@
 """Re-executing recorded simulated episodes and finding where they diverge from their trace.
 
 For each episode the replayer rebuilds the environment from the recorded backend, task, axis,
-seed and backend configuration, checks that the model hashes as recorded, and runs the policy
-named in the run header under the route's resolved prompt. At every step it compares, in this
-order, the prompt hash, the simulator state hash (and the proprioception), and the action with
-what the trace logged, then steps with the re-inferred action. The first difference ends the
-episode's replay and is reported with the quantity and its size. An episode that cannot be
-replayed here (unknown backend, another MuJoCo version, model or policy hash) is reported with
+seed and backend configuration, checks that the record's labels follow from them (suite, cell,
+the route's instruction, the seed against the recorded run seed, the model hash, the
+perturbation: `replay.sim_checks`), and runs the policy named in the run header under the
+route's resolved prompt. At every step it compares, in this order, the step's position, the
+task's step budget, the prompt hash, the simulator state hash (and the proprioception), and the
+action with what the trace logged, then steps with the re-inferred action. The first difference
+ends the episode's replay and is reported with the quantity and its size. An episode that cannot
+be replayed here (unknown backend, another MuJoCo or town version, policy hash) is reported with
 the reason, never silently skipped.
 
 Steps come before their episode record in a trace, so they are buffered one episode at a time:
@@ -18,12 +20,14 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Iterator, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Literal
 
 from replay.divergence import Divergence
 from replay.logged import LoggedOptions, is_logged, replay_logged
+from replay.sim_checks import NO_RUN_SEED, RUN_SEED, SceneVersionError, label_divergence, run_seed_of
+from schema.errors import TraceError
 from schema.hashing import sha256_text
 from schema.io import iter_trace
 from schema.records import Episode, Route, RunHeader, Step
@@ -84,6 +88,10 @@ class _Context:
     supplied: FrozenPolicy | None = None
     # Policies by image size, each checked against the header's parameter hash.
     policies: dict[int, FrozenPolicy] = field(default_factory=dict)
+    # The run seed of the file's first simulated episode that records one (all must share it).
+    run_seed: tuple[str, int] | None = None
+    # Whether the file's "run seed not recorded" note has been given.
+    noted: bool = False
 
     def policy(self, image_size: int) -> FrozenPolicy:
         """The header's policy for `image_size` images, or raise _Unreplayable."""
@@ -104,7 +112,8 @@ class _Context:
                 assert policy is not None  # _problem refused unknown ids
             recorded = self.header.policy.parameter_sha256
             if policy.parameter_sha256 != recorded:
-                raise _Unreplayable(f"policy parameter hash differs: recorded {recorded[:12]}..., "
+                size = "" if self.supplied is not None else f" for backend_config.image_size {image_size}"
+                raise _Unreplayable(f"policy parameter hash differs{size}: recorded {recorded[:12]}..., "
                                     f"here {policy.parameter_sha256[:12]}...")  # fmt: skip
             self.policies[image_size] = policy
         return self.policies[image_size]
@@ -116,8 +125,9 @@ def replay_file(path: str | Path, *, episode_ids: Sequence[str] | None = None,
     """Replay every episode of one trace (or those in `episode_ids`), yielding one result each.
 
     Simulated episodes re-run on the tabletop; logged (imported LeRobot) episodes replay their
-    commands on the PiPER arm model with `logged` options. Raises the reader's `TraceError` for a
-    damaged file, after yielding the episodes before it.
+    commands on the PiPER arm model with `logged` options. An episode whose route was not logged
+    before it is yielded once the file is read (unreplayable: its route logged after it, or not at
+    all). Raises the reader's `TraceError` for a damaged file, after yielding the episodes before it.
     """
     name = str(path)
     ctx: _Context | None = None
@@ -125,7 +135,11 @@ def replay_file(path: str | Path, *, episode_ids: Sequence[str] | None = None,
     steps: dict[str, list[Step]] = {}
     wanted = set(episode_ids) if episode_ids else None
     arms: dict[str, PiperModel] = {}
-    for record in iter_trace(path):
+    # Episodes whose route was not logged before them, replayed once the file is read: is their route later, or
+    # nowhere? A damaged file's error is raised after them.
+    late: list[tuple[Episode, list[Step]]] = []
+    damage: list[TraceError] = []
+    for record in _until_damage(iter_trace(path), damage):
         if isinstance(record, RunHeader):
             supplied = logged.policy if logged is not None else None
             ctx = _Context(record, _problem(record, supplied), supplied)
@@ -140,12 +154,39 @@ def replay_file(path: str | Path, *, episode_ids: Sequence[str] | None = None,
             assert ctx is not None
             episode_steps = steps.pop(record.episode_id, [])
             route = routes.get(record.route_id)
-            if is_logged(record):
+            if route is None:
+                late.append((record, episode_steps))
+            elif is_logged(record):
                 assert ctx is not None
                 yield _replay_logged_episode(name, ctx.header, route, record, episode_steps, logged or LoggedOptions(),
                                              arms)  # fmt: skip
             else:
                 yield _replay_episode(name, ctx, route, record, episode_steps)
+    for record, episode_steps in late:
+        assert ctx is not None
+        if is_logged(record):
+            result = _replay_logged_episode(name, ctx.header, None, record, episode_steps, logged or LoggedOptions(),
+                                            arms)  # fmt: skip
+        else:
+            result = _replay_episode(name, ctx, None, record, episode_steps)
+        if record.route_id in routes and result.reason == _no_route(record):
+            result = replace(result, reason=f"route {record.route_id} is logged after its episode (a route is logged "
+                             "before the steps it decides)")  # fmt: skip
+        yield result
+    if damage:
+        raise damage[0]
+
+
+def _until_damage(records: Iterator[object], damage: list[TraceError]) -> Iterator[object]:
+    """The records of `records` up to a `TraceError`, which is appended to `damage` instead of raised."""
+    try:
+        yield from records
+    except TraceError as err:
+        damage.append(err)
+
+
+def _no_route(episode: Episode) -> str:
+    return f"route {episode.route_id} is not in the file"
 
 
 def _problem(header: RunHeader, supplied: FrozenPolicy | None) -> str | None:
@@ -172,9 +213,12 @@ def _replay_episode(file: str, ctx: _Context, route: Route | None, episode: Epis
                     logged: list[Step]) -> EpisodeReplay:  # fmt: skip
     start = time.perf_counter()
 
+    notes: list[str] = []
+
     def result(status: Status, divergence: Divergence | None = None, reason: str | None = None,
                n: int = 0) -> EpisodeReplay:  # fmt: skip
-        return EpisodeReplay(file, episode.episode_id, status, n, time.perf_counter() - start, divergence, reason)
+        return EpisodeReplay(file, episode.episode_id, status, n, time.perf_counter() - start, divergence, reason,
+                             details=tuple(notes))  # fmt: skip
 
     try:
         env = _environment(ctx, route, episode)
@@ -182,6 +226,12 @@ def _replay_episode(file: str, ctx: _Context, route: Route | None, episode: Epis
         return result("unreplayable", reason=str(why))
     try:
         assert route is not None
+        try:
+            divergence = label_divergence(ctx.header, route, episode, env.task, env) or _run_seed(ctx, episode, notes)
+        except SceneVersionError as why:
+            return result("unreplayable", reason=str(why))
+        if divergence is not None:
+            return result("diverged", divergence)
         try:
             policy = ctx.policy(env.image_size)
         except _Unreplayable as why:
@@ -192,6 +242,22 @@ def _replay_episode(file: str, ctx: _Context, route: Route | None, episode: Epis
     return result("identical" if divergence is None else "diverged", divergence, n=n)
 
 
+def _run_seed(ctx: _Context, episode: Episode, notes: list[str]) -> Divergence | None:
+    """A divergence when `episode`'s run seed is not the one its file's episodes share; notes a missing one once."""
+    seed = run_seed_of(episode)
+    if seed is None:
+        if RUN_SEED not in episode.backend_config and not ctx.noted:
+            ctx.noted = True
+            notes.append(NO_RUN_SEED)
+        return None
+    if ctx.run_seed is None:
+        ctx.run_seed = (episode.episode_id, seed)
+    elif ctx.run_seed[1] != seed:
+        first, other = ctx.run_seed
+        return Divergence(-1, "run_seed", f"run seed {seed}, but episode {first} of this file has run seed {other}")
+    return None
+
+
 def _replay_logged_episode(file: str, header: RunHeader, route: Route | None, episode: Episode, logged: list[Step],
                            options: LoggedOptions, arms: dict[str, PiperModel]) -> EpisodeReplay:  # fmt: skip
     from replay.piper import load_piper_model
@@ -199,7 +265,7 @@ def _replay_logged_episode(file: str, header: RunHeader, route: Route | None, ep
     start = time.perf_counter()
     if route is None:
         return EpisodeReplay(file, episode.episode_id, "unreplayable", 0, 0.0,
-                             reason=f"route {episode.route_id} is not in the file")  # fmt: skip
+                             reason=_no_route(episode))  # fmt: skip
     key = options.model_path or ""
     if key not in arms:
         arms[key] = load_piper_model(options.model_path)
@@ -228,7 +294,7 @@ def _environment(ctx: _Context, route: Route | None, episode: Episode) -> Tablet
     if ctx.problem is not None:
         raise _Unreplayable(ctx.problem)
     if route is None:
-        raise _Unreplayable(f"route {episode.route_id} is not in the file")
+        raise _Unreplayable(_no_route(episode))
     if episode.task is None or episode.axis is None or episode.seed is None:
         raise _Unreplayable("the episode record lacks its task, axis or seed")
     try:
@@ -242,10 +308,6 @@ def _environment(ctx: _Context, route: Route | None, episode: Episode) -> Tablet
         env = TabletopEnv(task, episode.axis, episode.seed, image_size=size)
     except ValueError as err:
         raise _Unreplayable(str(err)) from None
-    if episode.model_sha256 is not None and env.model_sha256 != episode.model_sha256:
-        env.close()
-        raise _Unreplayable(f"model hash differs: recorded {episode.model_sha256[:12]}..., "
-                            f"rebuilt {env.model_sha256[:12]}...")  # fmt: skip
     return env
 
 
@@ -258,8 +320,14 @@ def _compare(env: TabletopEnv, policy: FrozenPolicy, route: Route, episode: Epis
         return Divergence(-1, "initial_state", _hashes(episode.initial_state_sha256, env.initial_state_sha256)), 0
     policy.reset()
     success = False
-    for step in logged:
+    budget = env.task.max_steps
+    for i, step in enumerate(logged):
         t = step.t
+        if t != i:
+            said = f"step {i} is missing (the next logged step is t={t})" if t > i else f"step t={t} is logged again"
+            return Divergence(i, "steps", said), i
+        if t >= budget:
+            return Divergence(t, "steps", f"step {t} is past the task's budget of {budget} steps"), t
         if step.prompt_sha256 != prompt_hash:
             return Divergence(t, "prompt", _hashes(step.prompt_sha256, prompt_hash)), t
         proprio = tuple(float(p) for p in obs["proprio"])
@@ -287,18 +355,12 @@ def _compare(env: TabletopEnv, policy: FrozenPolicy, route: Route, episode: Epis
     n = len(logged)
     if n != episode.steps:
         return Divergence(n, "steps", f"episode record says {episode.steps} steps, {n} logged"), n
-    if not success and n < _max_steps(episode):
+    if not success and n < budget:
         return Divergence(n, "steps", f"logged {n} steps, but the goal does not hold and the budget is not spent"), n
-    if episode.success is not None and success != episode.success:
+    # Only an episode that never stepped may be unjudged: the replay judged this one.
+    if (episode.success is not None or n > 0) and success != episode.success:
         return Divergence(n, "success", f"logged success={episode.success}, replayed {success}"), n
     return None, n
-
-
-def _max_steps(episode: Episode) -> int:
-    from replay.sim.tasks import task_by_name
-
-    assert episode.task is not None
-    return task_by_name(episode.task).max_steps
 
 
 def _hashes(logged: str, replayed: str) -> str:

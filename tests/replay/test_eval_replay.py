@@ -132,9 +132,9 @@ def test_another_mujoco_version_is_refused(eval_dir: Path, tmp_path: Path, capsy
 @pytest.mark.slow
 @pytest.mark.parametrize(
     ("field", "value", "message"),
-    [("backend", "isaac-sim", "unknown backend 'isaac-sim'"), ("model_sha256", "0" * 64, "model hash differs"),
-     ("task", "no_such_task", "unknown task 'no_such_task'")],
-    ids=["backend", "model-hash", "task"],
+    # An edited model hash is a divergence of the scene (tests/replay/test_redteam_round3_sim.py).
+    [("backend", "isaac-sim", "unknown backend 'isaac-sim'"), ("task", "no_such_task", "unknown task 'no_such_task'")],
+    ids=["backend", "task"],
 )
 def test_unreplayable_episodes_exit_2(eval_dir: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str],
                                       field: str, value: str, message: str) -> None:  # fmt: skip
