@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import re
 import sys
 from pathlib import Path
@@ -209,6 +210,9 @@ def run_import_command(args: argparse.Namespace) -> int:
           f"({result.matched} routes matched, {result.re_resolved} re-resolved{skipped}{language}{unrouted})")
     for line in result.prompt_mismatches:
         print(f"  prompt hash differs from its route: {line}")
+    if result.not_piper is not None:  # the trace is whole; only `town replay` needs the PiPER
+        print(f"  not replayable on the PiPER model (town replay calls these episodes unreplayable; verify and "
+              f"report take them): {result.not_piper}")  # fmt: skip
     return EXIT_OK
 
 
@@ -240,8 +244,8 @@ def run_replay_command(args: argparse.Namespace) -> int:
     from schema.paths import trace_files
 
     files = trace_files(args.traces)
-    if args.joint_tolerance is not None and not args.joint_tolerance >= 0:
-        raise UsageError(f"--joint-tolerance must be a non-negative number, got {args.joint_tolerance}")
+    if args.joint_tolerance is not None and not 0 <= args.joint_tolerance < math.inf:  # NaN and inf too
+        raise UsageError(f"--joint-tolerance must be a finite non-negative number, got {args.joint_tolerance}")
     if args.model is not None and not Path(args.model).is_file():
         raise UsageError(f"--model {args.model}: no such file")
     # The outputs are checked before anything is replayed: an existing one, an input, odd paths.
@@ -254,8 +258,8 @@ def run_replay_command(args: argparse.Namespace) -> int:
             plots.mkdir(exist_ok=True)
         except OSError as err:
             raise OutputError(plots, f"cannot create: {err.strerror or err}") from err
-    if not args.action_tolerance >= 0:
-        raise UsageError(f"--action-tolerance must be a non-negative number, got {args.action_tolerance}")
+    if not 0 <= args.action_tolerance < math.inf:
+        raise UsageError(f"--action-tolerance must be a finite non-negative number, got {args.action_tolerance}")
     policy = build_policy(args.policy) if args.policy else None
     options = LoggedOptions(model_path=args.model, joint_tolerance=args.joint_tolerance, plot_dir=args.plots,
                             policy=policy, action_tolerance=args.action_tolerance)  # fmt: skip

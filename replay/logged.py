@@ -24,6 +24,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from replay.divergence import Divergence
+from schema.errors import DataError, UsageError
 from schema.hashing import sha256_bytes
 from schema.records import Episode, Route, RunHeader, Step
 from town_core.policy import FrozenPolicy
@@ -42,6 +43,10 @@ GRIPPER_TOLERANCE = 1e-3  # m
 TRACKING_TOLERANCE = (ARM_JOINT_TOLERANCE,) * 6 + (GRIPPER_TOLERANCE,)
 # The same tolerance at the end effector: the distance between the logged and the replayed hand.
 EE_TOLERANCE = 1e-3  # m
+# Values a frame of the PiPER's 7-layout (joint1..joint6, then the gripper's opening), and what a LeRobot
+# `robot_type` naming it contains.
+PIPER_WIDTH = 7
+PIPER_ROBOT_TYPE = "piper"
 
 
 @dataclass(frozen=True)
@@ -119,17 +124,69 @@ def tolerance_text(options: LoggedOptions) -> str:
     return f"{options.joint_tolerance:g} per joint"
 
 
+def is_piper_robot_type(robot_type: str | None) -> bool:
+    """Whether a LeRobot `robot_type` names the AgileX PiPER (`PIPER_ROBOT_TYPE` in it, any case: "piper",
+    "agilex_piper", "piper_follower"); None (a dataset that does not say) is taken to be one."""
+    return robot_type is None or PIPER_ROBOT_TYPE in robot_type.lower()
+
+
+def not_piper_reason(episode: Episode, logged: list[Step]) -> str | None:
+    """Why `episode` is not a PiPER episode the arm model can replay (its robot type, or a step whose state or
+    command is not the PiPER's 7 joint values), or None."""
+    robot_type = episode.backend_config.get("robot_type")
+    if robot_type is None and episode.backend.startswith("lerobot:"):
+        robot_type = episode.backend[len("lerobot:"):]
+    if not is_piper_robot_type(None if robot_type is None else str(robot_type)):
+        return (f"robot_type {str(robot_type)!r} is not the AgileX PiPER, the only arm this replayer models "
+                "(its episodes verify and report as any other)")  # fmt: skip
+    for step in logged:
+        widths = {len(step.action), len(step.proprio) if step.proprio is not None else 0}
+        if widths != {PIPER_WIDTH}:
+            state = "no state" if step.proprio is None else f"{len(step.proprio)} state values"
+            return (f"step t={step.t} logs {state} and {len(step.action)} command values: the PiPER model "
+                    f"replays its {PIPER_WIDTH} joint values (joint1..joint6, gripper)")  # fmt: skip
+    return None
+
+
+def foreign_route(route: Route, episode: Episode) -> str | None:
+    """Why an imported episode's route was decided for another dataset episode (as `town verify` checks under I2:
+    the importer gives dataset episode N's route input id "N", and a re-resolved route the logged task as its
+    instruction), or None."""
+    index = episode.backend_config.get("episode_index")
+    if episode.route_origin is None or not isinstance(index, int) or isinstance(index, bool):
+        return None
+    if route.input_id != str(index):
+        return (f"route {route.route_id} was decided for input_id {route.input_id!r}, not for dataset episode "
+                f"{index} (input_id '{index}')")  # fmt: skip
+    if episode.route_origin == "re_resolved" and route.instruction != episode.task:
+        return (f"re-resolved route {route.route_id} resolved {route.instruction!r}, not the logged task "
+                f"{episode.task!r}")  # fmt: skip
+    return None
+
+
 def replay_logged(route: Route, episode: Episode, logged: list[Step], piper: PiperModel, options: LoggedOptions,
                   header: RunHeader) -> LoggedReplay:  # fmt: skip
     """Replay one logged episode: hashes and prompts, re-inferred actions (with a policy), then its commands.
 
-    Raises ValueError when it cannot be replayed here (a supplied policy that is not the logged one, steps
-    holding action chunks, which the arm cannot take as one command per frame).
+    Raises ValueError when it cannot be replayed here (an episode of another robot or of other than the PiPER's 7
+    values a frame, a supplied policy that is not the logged one, steps holding action chunks, which the arm cannot
+    take as one command per frame, a one-frame episode, whose only state precedes its only command, an fps the
+    model's timestep cannot follow).
     """
     from replay.piper import plot_ee_path
     from replay.piper import replay_logged as replay_commands
 
     start = time.perf_counter()
+    chunked = next((s for s in logged if s.action_shape is not None), None)
+    if chunked is not None:
+        raise ValueError(f"step t={chunked.t} holds an action chunk of shape {list(chunked.chunk_shape)}: the arm "
+                         "model replays one command per frame")  # fmt: skip
+    other = not_piper_reason(episode, logged)
+    if other is not None:
+        raise ValueError(other)
+    foreign = foreign_route(route, episode)
+    if foreign is not None:
+        return LoggedReplay(Divergence(-1, "route", foreign), [], time.perf_counter() - start)
     for step in logged:
         if step.prompt_sha256 != route.resolved_prompt_sha256:
             detail = f"logged {step.prompt_sha256[:12]}..., route p* {route.resolved_prompt_sha256[:12]}..."
@@ -137,16 +194,18 @@ def replay_logged(route: Route, episode: Episode, logged: list[Step], piper: Pip
         if sha256_bytes(np.asarray(step.proprio, dtype="<f8").tobytes()) != step.state_sha256:
             return LoggedReplay(Divergence(step.t, "state", "the logged state does not hash to its state_sha256"), [],
                                 time.perf_counter() - start)  # fmt: skip
-    if not logged:
-        return LoggedReplay(None, ["no steps"], time.perf_counter() - start, exact=True)
-    if options.policy is not None:
+    if options.policy is not None and logged:
         inferred = reinfer(route, logged, header, options)
         if inferred is not None:
             return LoggedReplay(inferred, [], time.perf_counter() - start)
-    chunked = next((s for s in logged if s.action_shape is not None), None)
-    if chunked is not None:
-        raise ValueError(f"step t={chunked.t} holds an action chunk of shape {list(chunked.chunk_shape)}: the arm "
-                         "model replays one command per frame")  # fmt: skip
+    if not logged and episode.steps:
+        return LoggedReplay(None, [], time.perf_counter() - start)  # the replayer reports the missing steps
+    if len(logged) < 2:
+        # A command's effect shows in the state logged with the next frame: with one frame (or none) no command
+        # is ever compared with a state, and "identical" would claim what was not checked.
+        raise ValueError(f"an episode of {len(logged)} frame{'' if len(logged) == 1 else 's'}: its only state "
+                         "precedes its only command, so no command can be compared with a logged state (prompt "
+                         "and state hashes checked)" if logged else "an episode of no frames: nothing to replay")
     fps = episode.backend_config.get("fps")
     if not isinstance(fps, int | float) or isinstance(fps, bool) or fps <= 0:
         return LoggedReplay(Divergence(-1, "backend_config", f"fps is {fps!r}, not a positive number"), [], 0.0)
@@ -154,8 +213,11 @@ def replay_logged(route: Route, episode: Episode, logged: list[Step], piper: Pip
     states = np.array([s.proprio for s in logged], dtype=np.float64)
     physical = options.joint_tolerance is None
     tolerance = TRACKING_TOLERANCE if options.joint_tolerance is None else options.joint_tolerance
-    report = replay_commands(piper, actions, states, float(fps), joint_tolerance=tolerance,
-                             ee_tolerance=EE_TOLERANCE if physical else None)  # fmt: skip
+    try:
+        report = replay_commands(piper, actions, states, float(fps), joint_tolerance=tolerance,
+                                 ee_tolerance=EE_TOLERANCE if physical else None)  # fmt: skip
+    except (UsageError, DataError) as err:  # e.g. an fps beyond the model's timestep: this episode's problem
+        raise ValueError(str(err)) from None
     arm = max(report.joint_error_max[:6])
     lines = [
         f"tracking error: arm joints max {arm * 1e3:.3g} mrad (mean {np.mean(report.joint_error_mean[:6]) * 1e3:.3g}"
@@ -180,6 +242,9 @@ def replay_logged(route: Route, episode: Episode, logged: list[Step], piper: Pip
         lines.append(f"end-effector path: {path}")
     if options.policy is not None:
         lines.append(f"every action re-inferred by {options.policy.policy_id} within {options.action_tolerance:g}")
+    # The last command's effect would show in a state logged after it, and the episode ends there.
+    lines.append(f"last command (step {logged[-1].t}) followed by no logged state: checked against the joint limits "
+                 "and for spikes only")  # fmt: skip
     divergence = None
     if report.first_divergent_step is not None:
         beyond = f" (beyond the tolerance: {tolerance_text(options)})"

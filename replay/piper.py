@@ -369,7 +369,9 @@ def replay_logged(piper: PiperModel, actions: np.ndarray, states: np.ndarray, fp
         if beyond[first].any():
             column = int(np.argmax(np.where(beyond[first], error[first] / np.maximum(tolerance, 1e-300), -1.0)))
             joint, size = STATE_NAMES[column], float(error[first, column])
-            quantity = f"{joint}: logged {logged[first, column]:.6g}, replayed {replayed[first, column]:.6g}"
+            unit = "m" if joint == "gripper" else "rad"
+            quantity = (f"{joint}: logged {logged[first, column]:.6g}, replayed {replayed[first, column]:.6g} "
+                        f"(differ by {size:.3g} {unit})")  # the values alone print alike under a tiny tolerance
         else:
             joint, size = "end effector", float(ee[first])
             quantity = f"end effector {size * 1e3:.3g} mm from the logged one"

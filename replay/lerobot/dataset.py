@@ -65,7 +65,7 @@ def _read_json(path: Path) -> Any:
     except (OSError, UnicodeDecodeError) as err:
         raise DatasetError(str(path), "<file>", f"cannot read: {type(err).__name__}: {err}") from err
     try:
-        return loads_bounded(text, where=str(path), error=lambda e: DatasetError(e.where, "<json>", e.problem))
+        return loads_bounded(text, where=str(path), error=lambda e: DatasetError(e.where, e.field, e.problem))
     except json.JSONDecodeError as err:
         raise DatasetError(str(path), "<json>", f"not valid JSON at line {err.lineno} column {err.colno}") from err
     except ValueError as err:  # a number of more than 4300 digits: Python refuses to convert it
@@ -130,5 +130,8 @@ def _read_info(root: Path) -> DatasetInfo:
         raise DatasetError(str(path), "total_episodes", f"expected a count, found {short_repr(total)}")
     video_path = info.get("video_path")
     video_keys = tuple(k for k, f in features.items() if isinstance(f, dict) and f.get("dtype") == "video")
+    declared = {k: (f["dtype"], tuple(f["shape"])) for k, f in features.items()
+                if isinstance(f, dict) and isinstance(f.get("dtype"), str) and isinstance(f.get("shape"), list)
+                and all(is_int(n) and n >= 0 for n in f["shape"])}  # fmt: skip
     return DatasetInfo(path, version, float(fps), robot_type, widths, names, data_path, chunks_size, total,
-                       video_path if isinstance(video_path, str) else None, video_keys)  # fmt: skip
+                       video_path if isinstance(video_path, str) else None, video_keys, declared)  # fmt: skip

@@ -7,7 +7,7 @@ the file and the field: `<file>: field '<field>': <problem>`. `DatasetInfo` (met
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -94,6 +94,8 @@ class DatasetInfo:
     total_episodes: int | None
     video_path: str | None
     video_keys: tuple[str, ...]
+    # (dtype, shape) of every feature that declares both (what lerobot computes per-episode stats of).
+    features: dict[str, tuple[str, tuple[int, ...]]] = field(default_factory=dict)
 
 
 @dataclass(frozen=True)

@@ -44,7 +44,7 @@ from tqdm import tqdm
 from replay.foxglove_frames import PATH_EVERY, PoseChannels, Write, pose_of
 from replay.lerobot.dataset import LoggedDataset, LoggedEpisode, read_dataset
 from replay.lerobot.episodes import LanguageRow
-from replay.lerobot.format import INFO_PATH, STATE_FEATURE
+from replay.lerobot.format import ACTION_FEATURE, INFO_PATH, STATE_FEATURE
 from replay.piper_report import STATE_NAMES
 from schema.clock import EpisodeClock
 from schema.constants import TOPIC_FOXGLOVE_ROUTE_LOG
@@ -96,6 +96,10 @@ class ImportResult:
     # and instruction rows with no route in the route trace (--routes only).
     language_routes: int = 0
     language_unrouted: int = 0
+    # Why `town replay` cannot replay these episodes on the PiPER model (another robot_type, or not the PiPER's 7
+    # values a frame), naming meta/info.json and the field; None for a PiPER dataset. The import itself is whole:
+    # routes, steps and outcomes verify and report as any arm's.
+    not_piper: str | None = None
 
 
 def import_lerobot(
@@ -174,7 +178,23 @@ def import_lerobot(
     routed = sum(len(r) for r in language)
     rows = sum(len(_language_ids(e)) for e in dataset.episodes)
     return ImportResult(out, count, steps, matched, count - matched, tuple(mismatches), skipped, routed,
-                        rows - routed)  # fmt: skip
+                        rows - routed, _not_piper(dataset))  # fmt: skip
+
+
+def _not_piper(dataset: LoggedDataset) -> str | None:
+    """Why the dataset's episodes are not the PiPER's, which `town replay` replays (`replay.logged`), or None."""
+    from replay.logged import PIPER_WIDTH, is_piper_robot_type
+
+    info = dataset.root / INFO_PATH
+    if not is_piper_robot_type(dataset.robot_type):
+        return f"{info}: field 'robot_type': {dataset.robot_type!r} is not the AgileX PiPER"
+    for feature in (STATE_FEATURE, ACTION_FEATURE):
+        widths = sorted({len(f.state if feature == STATE_FEATURE else f.action) for e in dataset.episodes
+                         for f in e.frames} - {PIPER_WIDTH})  # fmt: skip
+        if widths:
+            return (f"{info}: field 'features.{feature}.shape': {widths[0]} values a frame, not the PiPER's "
+                    f"{PIPER_WIDTH}")  # fmt: skip
+    return None
 
 
 def _load_piper(model: Path | None) -> PiperModel:
@@ -403,6 +423,10 @@ def _write(dataset: LoggedDataset, header: RunHeader, plan: list[Route], languag
                 writer.write(_episode_record(dataset, episode, route, origin), log_time_ns=clock.latest())
                 bar.update(len(episode.frames))
         # Exclusive without force (a concurrent import to `out` loses), os.replace with it.
+        if force:  # the signature of a trace being replaced signs the old bytes
+            from schema.signing import drop_signature
+
+            drop_signature(out)
         publish(partial, out, force=force)
     finally:
         # Only the partial file is ever removed: whatever was at `out` stays until the rename replaces it.

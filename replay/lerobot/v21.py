@@ -24,6 +24,7 @@ from replay.lerobot.format import (
     V21_EPISODES_STATS_PATH,
     V21_TASKS_PATH,
 )
+from replay.lerobot.stats import check_episode_stats
 from replay.lerobot.tables import (
     assemble_dataset,
     assemble_episode,
@@ -58,7 +59,7 @@ def _jsonl(path: Path) -> list[tuple[int, dict[str, Any]]]:
             continue
         try:
             value = loads_bounded(line, where=f"{path}:{number}",
-                                  error=lambda e: DatasetError(e.where, "<json>", e.problem))  # fmt: skip
+                                  error=lambda e: DatasetError(e.where, e.field, e.problem))  # fmt: skip
         except json.JSONDecodeError as err:
             raise DatasetError(f"{path}:{number}", "<json>", f"not valid JSON at column {err.colno}") from err
         except ValueError as err:  # a number of more than 4300 digits: Python refuses to convert it
@@ -114,11 +115,9 @@ def _v21_files(root: Path, info: DatasetInfo, metas: list[EpisodeMeta]) -> None:
         gap = next(k for k, v in enumerate(indices) if k != v)
         raise DatasetError(str(root / V21_EPISODES_PATH), EPISODE_INDEX,
                            f"episodes are not numbered 0..{len(indices) - 1}: episode {gap} is missing")  # fmt: skip
-    # lerobot loads the per-episode stats of a v2.1 dataset (it does not need them to read the frames).
+    # lerobot loads and aggregates the per-episode stats of a v2.1 dataset (it does not need them for the frames).
     stats_path = root / V21_EPISODES_STATS_PATH
-    for number, entry in _jsonl(stats_path):
-        if not is_int(entry.get(EPISODE_INDEX)) or not isinstance(entry.get("stats"), dict):
-            raise DatasetError(f"{stats_path}:{number}", "stats", "expected an episode_index and an object of stats")
+    check_episode_stats(stats_path, _jsonl(stats_path), info, metas)
     for meta in metas:
         rows = parquet_rows(meta.data)
         _check_frame_schema(meta.data, parquet_schema(meta.data), info)

@@ -119,6 +119,30 @@ def test_language_instructions_are_imported_as_routes(tmp_path: Path, make_town:
     capsys.readouterr()
 
 
+
+def test_a_route_no_episode_names_passes_only_as_an_annotation_before_its_episodes_steps(
+        tmp_path: Path, make_town: Callable[..., TownInterface]) -> None:  # fmt: skip
+    # Language routes follow their episode's route before its first step (I2 names no episode for them); moved
+    # after the steps, a route no episode names is what a removed episode leaves behind, and I2 refuses it.
+    from tests.verifier import forge
+
+    root = _copy(tmp_path)
+    _annotate(root)
+    out = tmp_path / "trace.mcap"
+    import_lerobot(root, out, town=make_town(renderer="pi05", run_id="language"), policy_id=POLICY.policy_id,
+                   policy_sha256=POLICY.parameter_sha256, progress=False)  # fmt: skip
+    assert check_file(out).exit_code == 0
+    trace = forge.load(out)
+    moved = trace.routes(lambda d: d["input_id"] == "0/language_events/0")[0]
+    message = trace.messages.pop(moved)
+    episode = trace.indexes(forge.EPISODE, lambda d: d["episode_id"] == trace.messages[
+        trace.indexes(forge.EPISODE)[0]].data["episode_id"])[0]  # fmt: skip
+    trace.messages.insert(episode, message)  # after episode 0's steps, before its record
+    report = check_file(forge.write(forge.seal(trace), tmp_path / "moved.mcap"))
+    assert report.exit_code == 1
+    assert [o.route_id for o in report.tallies["I2"].offenders] == [message.data["route_id"]]
+    assert "belongs to no episode record" in report.tallies["I2"].offenders[0].reason
+
 def _content_not_text(persistent: list[Any]) -> None:
     persistent[0] = [{**persistent[0][0], "content": None, "role": None}]
 

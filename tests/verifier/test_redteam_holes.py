@@ -104,8 +104,18 @@ def _imported(episodes: Trace) -> Trace:
     """The episode trace as `town import lerobot --routes` writes one: copied routes, recorded episodes."""
     trace = episodes.clone()
     trace.header["routes_copied"] = True
-    for i in trace.indexes(EPISODE):
-        trace.messages[i].data["route_origin"] = "recorded"
+    for k, i in enumerate(trace.indexes(EPISODE)):
+        record = trace.messages[i].data
+        record["route_origin"] = "recorded"
+        # What the importer writes of dataset episode k (I2, verifier/imported_checks.py): its index, the id it
+        # makes of it, and the input id of its route.
+        record["backend_config"]["episode_index"] = k
+        old, record["episode_id"] = record["episode_id"], f"episode_{k:06d}"
+        for m in trace.messages:
+            if m.topic == STEP and m.data["episode_id"] == old:
+                m.data["episode_id"] = record["episode_id"]
+            elif m.topic == ROUTE and m.data["route_id"] == record["route_id"]:
+                m.data["input_id"] = str(k)
     return trace
 
 
