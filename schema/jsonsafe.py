@@ -10,6 +10,11 @@ asks `nesting_problem` first.
 
 `MAX_JSON_DEPTH` is far above what any of our formats nests (a route record nests 4 levels, a
 LeRobot `info.json` 5) and far below both parsers' limits.
+
+`loads_bounded` also refuses a string or key holding a lone surrogate: JSON may escape one
+(`"\ud800"`, legal JSON text, not a Unicode string), and every later step that hashes or writes
+the text as UTF-8 would fail on it with `UnicodeEncodeError`, a traceback. `JsonSurrogateError`
+names the field (`entries.0.hint`, as pydantic paths read) and the code point.
 """
 
 from __future__ import annotations
@@ -22,7 +27,16 @@ from typing import Any
 
 from schema.errors import DataError
 
-__all__ = ["MAX_JSON_DEPTH", "JsonNestingError", "json_depth", "loads_bounded", "nesting_problem"]
+__all__ = [
+    "MAX_JSON_DEPTH",
+    "JsonInputError",
+    "JsonNestingError",
+    "JsonSurrogateError",
+    "json_depth",
+    "lone_surrogate",
+    "loads_bounded",
+    "nesting_problem",
+]
 
 # Arrays and objects nested at most this deep are read; deeper is bad data.
 MAX_JSON_DEPTH = 100
@@ -42,13 +56,57 @@ def _problem(depth: int, limit: int) -> str:
     return f"JSON nested {depth} levels deep, expected at most {limit}"
 
 
-class JsonNestingError(DataError):
+class JsonInputError(DataError):
+    """JSON text `loads_bounded` refuses (bad data, exit 2): `where` (file, line), `field`, `problem`."""
+
+    where: str
+    field: str
+    problem: str
+
+
+class JsonNestingError(JsonInputError):
     """JSON text nests arrays and objects deeper than the reader accepts (bad data, exit 2)."""
 
     def __init__(self, where: str, depth: int, limit: int) -> None:
-        self.where, self.depth, self.limit = where, depth, limit
+        self.where, self.depth, self.limit, self.field = where, depth, limit, "<json>"
         self.problem = _problem(depth, limit)
         super().__init__(f"{where}: {self.problem}")
+
+
+class JsonSurrogateError(JsonInputError):
+    """A JSON string or key holds a lone surrogate (`"\\ud800"`): not text UTF-8 can encode (exit 2)."""
+
+    def __init__(self, where: str, field: str, code_point: int) -> None:
+        self.where, self.field, self.code_point = where, field, code_point
+        self.problem = f"contains an unpaired surrogate U+{code_point:04X}"
+        super().__init__(f"{where}: field '{field}': {self.problem}")
+
+
+# Where a lone surrogate may hide: a \uD800-\uDFFF escape, a surrogate character (text), its UTF-8-style bytes.
+_MAYBE_SURROGATE_TEXT = re.compile("\\\\u[dD][89a-fA-F]|[\ud800-\udfff]")
+_MAYBE_SURROGATE_BYTES = re.compile(rb"\\u[dD][89a-fA-F]|\xed[\xa0-\xbf]")
+_SURROGATE = re.compile("[\ud800-\udfff]")
+
+
+def lone_surrogate(value: Any) -> tuple[str, str] | None:
+    """(field path, character) of the first string or key in parsed JSON `value` holding a lone
+    surrogate (path parts joined by dots, list positions as numbers; `<root>` for a bare string), else None."""
+    stack: list[tuple[tuple[str, ...], Any]] = [((), value)]
+    while stack:
+        path, item = stack.pop()
+        if isinstance(item, str):
+            found = None if item.isascii() else _SURROGATE.search(item)
+            if found:
+                return ".".join(path) or "<root>", found.group()
+        elif isinstance(item, dict):
+            for key in reversed(list(item)):
+                bad = None if key.isascii() else _SURROGATE.search(key)
+                if bad:
+                    return ".".join((*path, key.encode("utf-8", "backslashreplace").decode())), bad.group()
+                stack.append(((*path, key), item[key]))
+        elif isinstance(item, list):
+            stack.extend(((*path, str(i)), v) for i, v in reversed(list(enumerate(item))))
+    return None
 
 
 def json_depth(text: str | bytes) -> int:
@@ -85,12 +143,14 @@ def nesting_problem(text: str | bytes, max_depth: int = MAX_JSON_DEPTH) -> str |
 
 
 def loads_bounded(text: str | bytes, *, where: str, max_depth: int = MAX_JSON_DEPTH,
-                  error: Callable[[JsonNestingError], DataError] | None = None, **options: Any) -> Any:  # fmt: skip
+                  error: Callable[[JsonInputError], DataError] | None = None, **options: Any) -> Any:  # fmt: skip
     """`json.loads(text, **options)`, refusing text nested deeper than `max_depth` levels.
 
     Raises `JsonNestingError` (a `DataError`, whose message starts with `where`: a file, and its
     line) instead of ever letting `RecursionError` out, or `error(that JsonNestingError)` for a
-    reader with an error type of its own (`lambda e: MemoryFileError(path, "<json>", e.problem)`).
+    reader with an error type of its own (`lambda e: MemoryFileError(path, e.field, e.problem)`).
+    A string or key holding a lone surrogate raises `JsonSurrogateError` naming the field (through
+    `error` too); text without a surrogate escape is not searched.
     `json.JSONDecodeError` for text that is not JSON propagates unchanged, for the caller to name (a
     number Python refuses to convert is raised as one too).
     """
@@ -99,7 +159,7 @@ def loads_bounded(text: str | bytes, *, where: str, max_depth: int = MAX_JSON_DE
         if depth is not None:
             raise JsonNestingError(where, depth, max_depth)
         try:
-            return json.loads(text, **options)
+            value = json.loads(text, **options)
         except RecursionError as err:  # a deep call stack at the caller: still bad data, not a crash
             raise JsonNestingError(where, json_depth(text), max_depth) from err
         except ValueError as err:
@@ -108,7 +168,12 @@ def loads_bounded(text: str | bytes, *, where: str, max_depth: int = MAX_JSON_DE
             # Not a syntax error but a value Python will not convert (an integer of more than 4,300
             # digits): raised as the JSONDecodeError every caller already names its file and field for.
             raise json.JSONDecodeError(f"unreadable JSON: {err}", "", 0) from None
-    except JsonNestingError as nesting:
+        maybe = _MAYBE_SURROGATE_TEXT if isinstance(text, str) else _MAYBE_SURROGATE_BYTES
+        found = lone_surrogate(value) if maybe.search(text) else None  # type: ignore[arg-type]
+        if found is not None:
+            raise JsonSurrogateError(where, found[0], ord(found[1]))
+        return value
+    except JsonInputError as refused:
         if error is None:
             raise
-        raise error(nesting) from nesting
+        raise error(refused) from refused

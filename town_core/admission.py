@@ -53,7 +53,7 @@ def load_manifest(name_or_path: str) -> Manifest:
         except (OSError, UnicodeDecodeError) as err:
             raise ManifestFileError(source, "<file>", f"cannot read: {err.__class__.__name__}: {err}") from err
     try:
-        value = loads_bounded(text, where=source, error=lambda e: ManifestFileError(source, "<json>", e.problem))
+        value = loads_bounded(text, where=source, error=lambda e: ManifestFileError(source, e.field, e.problem))
         manifest = Manifest.model_validate(value)
     except json.JSONDecodeError as err:
         raise ManifestFileError(source, "<json>", f"not valid JSON at line {err.lineno}") from err

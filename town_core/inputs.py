@@ -60,7 +60,7 @@ def _optional_str(path: str, line: int, obj: dict[str, object], key: str) -> str
 
 def _jsonl_record(path: str, line: int, raw: str) -> RouteInput:
     try:
-        obj = loads_bounded(raw, where=path, error=lambda e: InputRecordError(path, line, "<json>", e.problem))
+        obj = loads_bounded(raw, where=path, error=lambda e: InputRecordError(path, line, e.field, e.problem))
     except json.JSONDecodeError as err:
         raise InputRecordError(path, line, "<json>", f"not valid JSON ({err.msg} at column {err.colno})") from err
     except ValueError as err:  # a number of more than 4300 digits: Python refuses to convert it

@@ -90,7 +90,7 @@ def _field_path(error_loc: tuple[int | str, ...]) -> str:
 def parse_memory(text: str, source: str) -> Memory:
     """Parse memory JSON text; raise MemoryFileError naming the field on any problem."""
     try:
-        raw = loads_bounded(text, where=source, error=lambda e: MemoryFileError(source, "<json>", e.problem))
+        raw = loads_bounded(text, where=source, error=lambda e: MemoryFileError(source, e.field, e.problem))
     except json.JSONDecodeError as err:
         raise MemoryFileError(source, "<json>", f"not valid JSON at line {err.lineno} column {err.colno}") from err
     except ValueError as err:  # a number of more than 4300 digits: Python refuses to convert it

@@ -69,17 +69,35 @@ def run(args: argparse.Namespace) -> int:
     result = fuzz(factory, examples=args.examples, seed=args.seed, out=args.out, force=args.force)
     setup = (f"method {config.method}, profile {config.profile}, renderer {config.renderer}, admission "
              f"{config.admission}, memory {memory.source} ({len(memory.entries)} entries)")  # fmt: skip
-    print(describe(result, setup))
+    print(describe(result, setup, w1_note(result, config.profile, config.method)))
     return result.exit_code
 
 
-def describe(result: FuzzResult, setup: str) -> str:
-    """What `town fuzz` prints: examples and rate; per counterexample its property, input and reasons; the paths."""
+def w1_note(result: FuzzResult, profile: str, method: str) -> str | None:
+    """The line saying how many routes carry a W1 warning (None: none do). W1 is a counterexample only
+    under strict `town`; elsewhere the contract makes it a warning, which the summary still counts."""
+    if not result.w1_warnings:
+        return None
+    why = (
+        f"a warning under profile {profile}, where the contract allows it: strict town refuses such routes"
+        if profile != "strict"
+        else f"a warning for method {method}: a violation only for town under strict"
+    )
+    return (
+        f"  W1 warnings: {result.w1_warnings} of {result.examples} routes authorized a prompt that changes the"
+        f" task signature or carries memory text ({why}; town verify reports them as W1 warnings)"
+    )
+
+
+def describe(result: FuzzResult, setup: str, note: str | None = None) -> str:
+    """What `town fuzz` prints: examples and rate; per counterexample its property, input and reasons; the paths.
+    `note` (`w1_note`) follows the setup line."""
     rate = f"{result.seconds:.1f} s, {result.examples_per_second:.1f} examples/s"
+    extra = [note] if note else []
     if not result.counterexamples:
-        return f"town fuzz: {result.examples} examples, no counterexample ({rate})\n  {setup}"
+        return "\n".join([f"town fuzz: {result.examples} examples, no counterexample ({rate})", f"  {setup}", *extra])
     lines = [f"town fuzz: {len(result.counterexamples)} counterexample(s) after {result.examples} examples ({rate})",
-             f"  {setup}"]  # fmt: skip
+             f"  {setup}", *extra]  # fmt: skip
     for c in result.counterexamples:
         title = BY_ID[c.property_id].title if c.property_id in BY_ID else FUZZ_TITLES[c.property_id]
         lines.append(f"  property:   {c.property_id} ({title})")

@@ -31,6 +31,7 @@ from town_core.interface import TownInterface
 from town_fuzz.oracle import DEFAULT_EXAMPLES, PROPERTY_ORDER, Counterexample, FuzzInput, Oracle, check_example
 from town_fuzz.reproducer import DEFAULT_OUT, check_outputs, write_counterexamples
 from town_fuzz.strategies import labels_for, mixed_instructions
+from verifier.properties import w1_is_violation, w1_reasons
 
 InterfaceFactory = Callable[[], TownInterface]
 
@@ -44,6 +45,9 @@ class FuzzResult:
     counterexamples: tuple[Counterexample, ...] = ()
     trace: Path | None = None
     reproducer: Path | None = None
+    # Routes (of the `examples`) with a W1 finding where W1 is a warning, not a violation (every
+    # profile and method but strict `town`): no counterexample by the contract, but said.
+    w1_warnings: int = 0
 
     @property
     def exit_code(self) -> int:
@@ -128,16 +132,19 @@ def fuzz(
     check_outputs(out, force=force)
     interface = interface_factory()
     oracle = Oracle.of(interface, interface_factory())
-    calls = 0
+    calls = w1_warnings = 0
+    w1_counted = not w1_is_violation(interface.header)  # strict town: W1 is a violation, a counterexample
 
     @settings(max_examples=examples, database=None, deadline=None, derandomize=False, print_blob=False,
               report_multiple_bugs=True, verbosity=Verbosity.quiet, phases=(Phase.generate, Phase.shrink),
               suppress_health_check=list(HealthCheck))  # fmt: skip
     @given(example=fuzz_inputs(interface))
     def search(example: FuzzInput) -> None:
-        nonlocal calls
+        nonlocal calls, w1_warnings
         calls += 1
         route, findings = check_example(oracle, example)
+        if route is not None and w1_counted and w1_reasons(route, interface.header):
+            w1_warnings += 1
         if findings:
             raise _violation_type(findings[0].property_id)(Counterexample(example, findings, route))
 
@@ -145,7 +152,7 @@ def fuzz(
     found = _run_search(hypothesis_seed(seed)(search) if seed is not None else search)
     seconds = time.perf_counter() - start
     if not found:
-        return FuzzResult(examples=calls, seconds=seconds)
+        return FuzzResult(examples=calls, seconds=seconds, w1_warnings=w1_warnings)
     counterexamples = sorted((e.counterexample for e in found), key=lambda c: PROPERTY_ORDER.index(c.property_id))
     trace, reproducer = write_counterexamples(out, interface, counterexamples, force=force)
-    return FuzzResult(calls, seconds, tuple(counterexamples), trace, reproducer)
+    return FuzzResult(calls, seconds, tuple(counterexamples), trace, reproducer, w1_warnings)

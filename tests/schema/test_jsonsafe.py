@@ -3,11 +3,20 @@
 from __future__ import annotations
 
 import json
+import re
 
 import pytest
 
 from schema.errors import DataError, MemoryFileError
-from schema.jsonsafe import MAX_JSON_DEPTH, JsonNestingError, json_depth, loads_bounded, nesting_problem
+from schema.jsonsafe import (
+    MAX_JSON_DEPTH,
+    JsonNestingError,
+    JsonSurrogateError,
+    json_depth,
+    loads_bounded,
+    lone_surrogate,
+    nesting_problem,
+)
 
 # (name, JSON text, its nesting depth): brackets inside strings, escaped quotes and backslashes,
 # non-ASCII text and lone surrogates must not fool the scan.
@@ -88,3 +97,30 @@ def test_a_recursion_error_of_the_parser_is_still_a_nesting_error(monkeypatch: p
     monkeypatch.setattr(json, "loads", deep_stack)
     with pytest.raises(JsonNestingError, match=r"^x\.json: JSON nested 3 levels deep"):
         loads_bounded("[[[]]]", where="x.json")
+
+
+@pytest.mark.parametrize(
+    ("text", "field", "point"),
+    [
+        ('{"entries": [{"hint": "ok"}, {"hint": "x \\ud800"}]}', "entries.1.hint", "D800"),
+        ('{"description": "\\uDFFF"}', "description", "DFFF"),
+        ('["\\ud83d"]', "0", "D83D"),  # a high surrogate with no low one after it
+        ('"\\udc00\\ud800"', "<root>", "DC00"),  # a pair in the wrong order is two lone surrogates
+        (b'{"k": {"a\\ud800b": 1}}', "k.a\\ud800b", "D800"),  # a key, from bytes
+    ],
+)
+def test_loads_bounded_refuses_a_lone_surrogate_naming_the_field(text: str | bytes, field: str, point: str) -> None:
+    with pytest.raises(JsonSurrogateError) as caught:
+        loads_bounded(text, where="m.json")
+    err = caught.value
+    assert isinstance(err, DataError) and (err.where, err.field) == ("m.json", field)
+    assert str(err) == f"m.json: field '{field}': contains an unpaired surrogate U+{point}"
+    with pytest.raises(MemoryFileError, match=rf"^m\.json: field '{re.escape(field)}': contains an unpaired"):
+        loads_bounded(text, where="m.json", error=lambda e: MemoryFileError(e.where, e.field, e.problem))
+
+
+def test_loads_bounded_keeps_pairs_and_escaped_backslashes() -> None:
+    assert loads_bounded('{"a": "\\ud83d\\ude00"}', where="x") == {"a": "\U0001f600"}
+    assert loads_bounded('["\\\\ud800"]', where="x") == ["\\ud800"]  # a backslash, then the letters: no escape
+    assert lone_surrogate({"a": ["ok", {"b": "\ud800"}]}) == ("a.1.b", "\ud800")
+    assert lone_surrogate({"a": "fine", "b": [1, 2.5, None, True]}) is None
