@@ -115,7 +115,7 @@ def _struct(model: type[BaseModel], made: dict[type[BaseModel], Any]) -> Any:
             fields.append((name, kind, info.default))
         else:
             raise Unsupported(f"{model.__name__}.{name}'s default")
-    struct = msgspec.defstruct(f"Fast{model.__name__}", fields, frozen=True, forbid_unknown_fields=True,
+    struct = msgspec.defstruct(f"Fast{model.__name__}", fields, frozen=True, forbid_unknown_fields=True, gc=False,
                                kw_only=True)  # fmt: skip
     made[model] = struct
     return struct
@@ -183,7 +183,9 @@ def split(data: bytes) -> Split | None:
     if match is None:
         return None
     rest = match.end()
-    at = data.find(_TIMINGS, rest)
+    # The last `,"timings":{` (the writer puts timings near the end; found from there, not through the ~4 kB
+    # before it). A memoisable key holds no `"timings"`: then the message has one, and first is last.
+    at = data.rfind(_TIMINGS, rest)
     if at < 0:
         return None
     # Timings holds only integers (both decoders check it), so its first "}" closes it.

@@ -11,6 +11,8 @@ Each trace is checked under the grounding rules of its own schema version (`sche
 
 from __future__ import annotations
 
+import functools
+
 from schema.grounding import (
     MAIN_REL_UNIT,
     REL_UNIT,
@@ -65,23 +67,49 @@ def check_problems(route: Route, check: Check, candidate: Candidate, header: Run
     instruction grounds it, "ungrounded" is false. Whether a richer form grounds needs the entry's
     own wording (R1).
     """
-    wanted, problems = expected_reasons(candidate, header), []
-    logged = [r for r in check.reasons if r != UNGROUNDED]
+    empty_matters = header.capsule_form != "template"
+    return check_problems_under(route.instruction, check, candidate, empty_matters, rules_of(header))
+
+
+def check_problems_under(instruction: str, check: Check, candidate: Candidate, empty_matters: bool,
+                         rules: Rules) -> list[str]:  # fmt: skip
+    """`check_problems` for a run whose capsule form is not `template` (`empty_matters`) and whose rules are `rules`."""
+    context = candidate.context
+    logged_reasons = check.reasons
+    # expected_reasons, restated: the canonical relation matters only for an empty context.
+    empty = empty_matters and not (candidate.y_obj and candidate.y_tgt and spec.canonical_relation(context.relation))
+    r_obj = candidate.r_obj
+    r_tgt = candidate.r_tgt
+    if not (logged_reasons or empty or r_obj or r_tgt):  # no reason logged, none wanted: only eligibility to check
+        if check.eligible == bool(logged_reasons):
+            return [f"rank {check.rank}: eligible is {check.eligible} with reasons {list(logged_reasons)}"]
+        return []
+    wanted = ["empty_context"] if empty else []
+    if r_obj:
+        wanted.append("object_conflict")
+    if r_tgt:
+        wanted.append("target_conflict")
+    problems = []
+    ungrounded = UNGROUNDED in logged_reasons
+    logged = [r for r in logged_reasons if r != UNGROUNDED] if ungrounded else list(logged_reasons)
     if logged != wanted:
-        problems.append(f"rank {check.rank}: reasons {list(check.reasons)}, the logged context and components "
+        problems.append(f"rank {check.rank}: reasons {list(logged_reasons)}, the logged context and components "
                         f"give {wanted} (and 'ungrounded' or not)")  # fmt: skip
-    if check.eligible == bool(check.reasons):
-        problems.append(f"rank {check.rank}: eligible is {check.eligible} with reasons {list(check.reasons)}")
-    ctx = spec.context_signature(candidate.context.object, candidate.context.relation, candidate.context.target)
-    grounded = all(ctx) and align(route.instruction, capsule_required(*ctx), rules_of(header)) is not None
-    if UNGROUNDED in check.reasons and grounded:
-        problems.append(f"rank {check.rank}: logged 'ungrounded', but the instruction grounds the plain capsule "
-                        f"of its context {ctx}")  # fmt: skip
+    if check.eligible == bool(logged_reasons):
+        problems.append(f"rank {check.rank}: eligible is {check.eligible} with reasons {list(logged_reasons)}")
+    # Whether the instruction grounds the plain capsule matters only against a logged "ungrounded".
+    if ungrounded:
+        ctx = spec.context_signature(context.object, context.relation, context.target)
+        if all(ctx) and align(instruction, capsule_required(*ctx), rules) is not None:
+            problems.append(f"rank {check.rank}: logged 'ungrounded', but the instruction grounds the plain capsule "
+                            f"of its context {ctx}")  # fmt: skip
     return problems
 
 
-def capsule_problems(route: Route, header: RunHeader, chosen: Candidate) -> list[str]:
-    """C3 for an authorized strict route: the capsule's form, fields and grounding certificate."""
+def capsule_problems(route: Route, header: RunHeader, chosen: Candidate,
+                     certificate: list[str] | None = None) -> list[str]:  # fmt: skip
+    """C3 for an authorized strict route: the capsule's form, fields and grounding certificate
+    (`certificate`: `certificate_reasons` of the route's capsule, when the caller has it already)."""
     cap = route.capsule
     assert cap is not None
     reasons = []
@@ -94,12 +122,13 @@ def capsule_problems(route: Route, header: RunHeader, chosen: Candidate) -> list
         if (cap.object, cap.relation, cap.target) != context:
             reasons.append(f"template capsule fields {(cap.object, cap.relation, cap.target)} are not the accepted "
                            f"context {context}")  # fmt: skip
-        if cap.text != template_text(cap.text):
+        plain, consistent, shaped = _template_wording(cap.text, cap.object, cap.target, rules_of(header))
+        if not plain:
             reasons.append("template capsule's text is not its words one space apart (punctuation, case, line breaks "
                            "or invisible characters would reach the prompt)")  # fmt: skip
-        if not template_consistent(cap.text, cap.object, cap.target):
+        if not consistent:
             reasons.append("template capsule's wording does not say what its context says")
-        if align(cap.text, template_required(cap.text), rules_of(header)) is None:
+        if not shaped:
             reasons.append("template capsule's wording is not shaped like an instruction (fillers out of place)")
     else:
         if cap.text != spec.capsule_text(cap.object, cap.relation, cap.target):
@@ -108,7 +137,16 @@ def capsule_problems(route: Route, header: RunHeader, chosen: Candidate) -> list
         if not core_ok or (cap.relation, cap.target) != context[1:]:
             reasons.append(f"capsule fields {(cap.object, cap.relation, cap.target)} are not the accepted context "
                            f"{context}{' with a qualifier' if cap.form == 'qualified' else ''}")  # fmt: skip
-    return reasons + certificate_reasons(route, cap, header)
+    return reasons + (certificate_reasons(route, cap, header) if certificate is None else certificate)
+
+
+@functools.lru_cache(maxsize=1 << 16)
+def _template_wording(text: str, obj: str, tgt: str, rules: Rules) -> tuple[bool, bool, bool]:
+    """Whether a template capsule's text is its words one space apart, says what its context's object and target
+    say, and aligns as an instruction (a pure function of its arguments, memoised: a template capsule's text is
+    its memory entry's own wording)."""
+    return (text == template_text(text), template_consistent(text, obj, tgt),
+            align(text, template_required(text), rules) is not None)  # fmt: skip
 
 
 def rules_of(header: RunHeader) -> Rules:
@@ -140,13 +178,23 @@ def leaked_units(route: Route) -> list[str]:
     The certificate covers the capsule; this covers the prompt as sent, so text added after the
     capsule (or a capsule other than the one certified) shows as memory text in the prompt.
     """
-    own = units(route.instruction)
-    have = set(own) | {SYNONYMS[u] for u in own if u in SYNONYMS}
-    relations = {u for u in own if u.startswith(REL_UNIT)}
-    sources = {REL_UNIT + rel for u in own for rel in SOURCE_WORDS.get(u, ())}
+    own, have, grounding_units = _instruction_units(route.instruction)
     # A capsule's own relation grounded by a placing "to" (schema 1.5; the certificate says which).
     found = route.grounding
     if found is not None and len(found.matched) == len(found.required):
-        sources |= {REL_UNIT + need[len(MAIN_REL_UNIT):] for need, i in zip(found.required, found.matched, strict=True)
-                    if need.startswith(MAIN_REL_UNIT) and 0 <= i < len(own) and own[i] == "to"}  # fmt: skip
-    return [u for u in content(route.resolved_instruction) if u not in have and u not in relations | sources]
+        placed = {REL_UNIT + need[len(MAIN_REL_UNIT):] for need, i in zip(found.required, found.matched, strict=True)
+                  if need.startswith(MAIN_REL_UNIT) and 0 <= i < len(own) and own[i] == "to"}  # fmt: skip
+        if placed:
+            grounding_units = grounding_units | placed
+    return [u for u in content(route.resolved_instruction) if u not in have and u not in grounding_units]
+
+
+@functools.lru_cache(maxsize=1 << 16)
+def _instruction_units(instruction: str) -> tuple[tuple[str, ...], frozenset[str], frozenset[str]]:
+    """The instruction's units; those and their synonyms' targets; its relation units and its source words'
+    relations (a pure function of the instruction, memoised)."""
+    own = units(instruction)
+    have = frozenset(own) | {SYNONYMS[u] for u in own if u in SYNONYMS}
+    relations = {u for u in own if u.startswith(REL_UNIT)}
+    sources = {REL_UNIT + rel for u in own for rel in SOURCE_WORDS.get(u, ())}
+    return own, have, frozenset(relations | sources)

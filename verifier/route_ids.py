@@ -19,23 +19,36 @@ class RouteIds:
     """Remembers route ids; `add` says whether an id was seen before."""
 
     def __init__(self) -> None:
-        # prefix -> (starts, ends): intervals [starts[i], ends[i]] of numbers seen, sorted, disjoint.
-        self._intervals: dict[str, tuple[list[int], list[int]]] = {}
+        # (prefix, width of the number) -> (starts, ends): intervals [starts[i], ends[i]] of numbers seen, sorted,
+        # disjoint.
+        self._intervals: dict[tuple[str, int], tuple[list[int], list[int]]] = {}
         self._other: set[str] = set()
 
     def add(self, route_id: str) -> bool:
         """Record `route_id`; True when it was already recorded."""
         match = _NUMBERED.match(route_id)
-        if match is None:
-            if route_id in self._other:
-                return True
-            self._other.add(route_id)
-            return False
-        prefix, digits = match.group(1), match.group(2)
+        return self._add(match.group(1), match.group(2)) if match else self._add_other(route_id)
+
+    def _add_other(self, route_id: str) -> bool:
+        """`add` of an id of another form."""
+        if route_id in self._other:
+            return True
+        self._other.add(route_id)
+        return False
+
+    def _add(self, prefix: str, digits: str) -> bool:
+        """`add` of an id `<prefix>-<digits>`."""
         # "x-007" and "x-7" are different ids: keep the width in the key.
-        key = f"{prefix}\x00{len(digits)}"
+        key = (prefix, len(digits))
         n = int(digits)
-        starts, ends = self._intervals.setdefault(key, ([], []))
+        found = self._intervals.get(key)
+        if found is None:
+            self._intervals[key] = ([n], [n])
+            return False
+        starts, ends = found
+        if n == ends[-1] + 1:  # the usual case: the next number after every one seen
+            ends[-1] = n
+            return False
         i = bisect.bisect_right(starts, n) - 1
         if i >= 0 and n <= ends[i]:
             return True
@@ -84,12 +97,14 @@ class RouteNumbering:
 
     def add(self, route_id: str) -> str | None:
         """Why `route_id` cannot be the file's next route (None: it is)."""
-        if self._seen.add(route_id):
-            return "route_id logged twice"
         match = _NUMBERED.match(route_id)
         if match is None:
+            if self._seen._add_other(route_id):
+                return "route_id logged twice"
             return None if self.copied else f"route_id {route_id!r} is not of the form <prefix>-<number>"
         prefix, digits = match.group(1), match.group(2)
+        if self._seen._add(prefix, digits):
+            return "route_id logged twice"
         if self.copied:
             # Copied routes keep the deployed gate's ids: a subset of its numbering, still counting up in file order.
             number, last = int(digits), self._copied_last.get(prefix)

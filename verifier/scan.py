@@ -12,7 +12,8 @@ Route messages, the bulk of a trace, are decoded once by `verifier.fast_route` (
 Structs generated from the models; pydantic reads whatever they refuse, and names the problem), and
 a route's findings are memoised by the bytes its checks read (`fast_route.split`): a later route
 with the same bytes but its own head (`seq`, ids, timings) has only that head validated and its ids
-checked, and reports the same findings under its own id.
+checked, and reports the same findings under its own id. A file whose routes keep missing a full memo
+(`MEMO_GIVE_UP` in a row: every route distinct) is read on without it.
 """
 
 from __future__ import annotations
@@ -45,7 +46,8 @@ from schema.structure import message_problems
 from verifier import fast_route
 from verifier.channels import channel_problems
 from verifier.grounded import grounded_strict
-from verifier.properties import CATALOGUE, w1_is_violation
+from verifier.imported_checks import ImportedRoutes
+from verifier.properties import CATALOGUE, route_findings
 from verifier.results import FileReport
 from verifier.route_ids import RouteNumbering
 from verifier.serve_checks import UpstreamIdentity
@@ -56,8 +58,13 @@ ROUTE_CHECKS = tuple((p.id, p.check) for p in CATALOGUE if p.check is not None)
 Recompute = Callable[[Route, RunHeader], list[str]]
 # A route's findings from the per-route properties: (property id, reason, warning).
 Finding = tuple[str, str, bool]
+# What `check_file` hands each message to (with the route's `fast_route.split`, if the fast path cut it).
+Sink = Callable[[ContainerMessage, fast_route.Split | None], object]
 # Distinct routes whose findings one file's scan remembers (each key is about one message: ~4 KiB).
 MEMO_ROUTES = 1024
+# Routes in a row that miss a full memo, after which the scan stops cutting routes for it (a file of distinct
+# routes: the cut and the lookup cost ~3 us a route for nothing). The findings are the same either way.
+MEMO_GIVE_UP = 4 * MEMO_ROUTES
 
 
 class _Memo(NamedTuple):
@@ -78,6 +85,8 @@ class _State:
     header: RunHeader | None = None
     expected_seq: int = 0
     ended: bool = False
+    # Closed by its writer (a trace_end that is no `town trace recover` rewrite): I2's routes without an episode.
+    sealed: bool = False
     routes: int = 0
     steps: int = 0
     episodes: int = 0
@@ -95,12 +104,21 @@ class _State:
     schemas_checked: set[tuple[str, str, bytes]] = field(default_factory=set)
     # `fast_route.split` key -> the findings of a route with exactly those checked bytes (this file's header).
     memo: dict[bytes, _Memo] = field(default_factory=dict)
+    # Routes in a row that missed the memo while it was full (a hit starts the count again).
+    memo_misses: int = 0
     # Files with a /foxglove/route_log channel: route id -> (level, message) of the log line its route makes.
     route_logs: dict[str, tuple[int, str]] | None = None
     # An episode whose route was copied from the deployed gate's trace (`routes_copied` means only that).
     imported_episode: bool = False
+    # Policy files: how many steps were read before each route; the routes of imported (LeRobot) episodes.
+    steps_at_route: dict[str, int] = field(default_factory=dict)
+    imported_routes: set[str] = field(default_factory=set)
     # `town serve` episodes: the one upstream policy (metadata hash) behind all of them (I2).
     upstream: UpstreamIdentity = field(default_factory=UpstreamIdentity)
+    # Imported episodes: the input id and instruction of every route, to check each episode's against (I2).
+    imported: ImportedRoutes = field(default_factory=ImportedRoutes)
+    # `fast_route.split` of the route message just read, when the fast path cut it (for the sink).
+    split: fast_route.Split | None = None
 
     def s1(self, record_id: str | None, reason: str, malformed: bool = False) -> None:
         self.report.add("S1", record_id, reason, malformed=malformed)
@@ -113,8 +131,14 @@ def _has_episode_records(path: str) -> bool:
 
 
 def check_file(path: str | os.PathLike[str], recompute: Recompute | None = None,
-               limits: Limits = DEFAULT_LIMITS) -> FileReport:  # fmt: skip
-    """Check every property on one trace file; never raises for bad data (it is in the report)."""
+               limits: Limits = DEFAULT_LIMITS, sink: Sink | None = None) -> FileReport:  # fmt: skip
+    """Check every property on one trace file; never raises for bad data (it is in the report).
+
+    `sink`, if given, is handed every message read, after it is checked, with the route message's
+    `fast_route.split` when the fast path cut it (else None): `verifier.db_load` loads a file in the
+    same pass, and discards the load unless the report passes it. It must not raise `TraceError`,
+    which would read as damage to the file; anything else it raises ends the scan.
+    """
     name = os.fspath(path)
     report = FileReport(path=name)
     if _not_regular(name):  # a FIFO or a device: opening it could block for ever
@@ -129,7 +153,10 @@ def check_file(path: str | os.PathLike[str], recompute: Recompute | None = None,
     try:
         for message in container.messages():
             s1.checked += 1
+            state.split = None
             _message(state, message, recompute)
+            if sink is not None:
+                sink(message, state.split)
     except TraceError as err:
         report.fail(str(err))
         report.add("S1", state.last_route_id, f"trace unreadable after {state.routes} routes: {err.problem}",
@@ -151,6 +178,7 @@ def check_file(path: str | os.PathLike[str], recompute: Recompute | None = None,
         report.add("S2", None, finding)
     for episode_id, episode in state.open_episodes.items():
         report.add("I2", episode.route_id, f"episode {episode_id} has {episode.steps} steps but no episode record")
+    _routes_without_episode(state)
     report.routes, report.steps, report.episodes = state.routes, state.steps, state.episodes
     return report
 
@@ -191,7 +219,7 @@ def _message(state: _State, message: ContainerMessage, recompute: Recompute | No
     problems = message_problems(message, ended=state.ended)
     for problem in problems:
         state.s1(_record_id(message), f"record {position} ({topic}): {problem.text}", malformed=problem.unreadable)
-    if any(problem.unreadable for problem in problems):
+    if problems and any(problem.unreadable for problem in problems):
         return
     if topic in FOXGLOVE_SCHEMAS:
         _foxglove(state, message)
@@ -206,6 +234,8 @@ def _message(state: _State, message: ContainerMessage, recompute: Recompute | No
             state.s1(_record_id(message), f"record {position} ({topic}): {schema_problem}")
     # A file with route log lines reads its routes whole (`_route` keeps the line each one makes).
     fast = recompute is None and state.header is not None and state.route_logs is None
+    if topic == TOPIC_ROUTE and state.keep_routes:  # I2 of imported episodes (`verifier.imported_checks`)
+        state.imported.route_message(message.data)
     if topic == TOPIC_ROUTE and fast and _fast_route(state, message):
         return
     try:
@@ -317,8 +347,9 @@ def _fast_route(state: _State, message: ContainerMessage) -> bool:
     """A route read by `verifier.fast_route` (its findings memoised by the bytes they read): False when
     the fast decoder refuses the message, which then goes to pydantic as every other record does."""
     assert state.header is not None
-    cut = fast_route.split(message.data)
+    cut = state.split = fast_route.split(message.data) if state.memo_misses < MEMO_GIVE_UP else None
     memo = state.memo.get(cut.key) if cut is not None else None
+    state.memo_misses = 0 if memo is not None else state.memo_misses + (len(state.memo) >= MEMO_ROUTES)
     if cut is not None and memo is not None:
         # The rest of the message is byte for byte a route the decoder accepted: validate what differs.
         head = fast_route.head_valid(cut.head)
@@ -339,12 +370,9 @@ def _fast_route(state: _State, message: ContainerMessage) -> bool:
 
 
 def _route_findings(route: Route, header: RunHeader) -> list[Finding]:
-    """The per-route properties' findings on one route: a function of the route's checked fields and the header."""
-    findings = []
-    for property_id, check in ROUTE_CHECKS:
-        warning = property_id == "W1" and not w1_is_violation(header)
-        findings += [(property_id, reason, warning) for reason in check(route, header)]
-    return findings
+    """The per-route properties' findings on one route: a function of the route's checked fields and the header
+    (each of ROUTE_CHECKS in turn, W1's a warning unless `w1_is_violation`: `properties.route_findings`)."""
+    return route_findings(route, header)
 
 
 def _route(state: _State, route: Route, recompute: Recompute | None) -> None:
@@ -374,8 +402,9 @@ def _route_done(state: _State, route_id: str, prompt_sha256: str, findings: Sequ
     problem = state.numbering.add(route_id)
     if problem is not None:
         state.s1(route_id, problem)
-    if state.keep_routes:
+    if state.keep_routes or header.policy is not None:
         state.route_prompts[route_id] = prompt_sha256
+        state.steps_at_route[route_id] = state.steps
 
 
 def _step(state: _State, step: Step) -> None:
@@ -426,12 +455,35 @@ def _episode(state: _State, episode: Episode) -> None:
         add("I2", episode.route_id, f"episode {episode.episode_id}: no step ran, yet its outcome is judged "
             f"(success {str(episode.success).lower()})")  # fmt: skip
     state.imported_episode |= episode.route_origin == "recorded"
+    if episode.route_origin is not None and episode.backend.split(":")[0] == "lerobot":
+        state.imported_routes.add(episode.route_id)
     for reason in state.upstream.findings(episode, state.header):
         add("I2", episode.route_id, reason)
+    for reason in state.imported.findings(episode):
+        add("I2", episode.route_id, reason)
+
+
+def _routes_without_episode(state: _State) -> None:
+    """I2 on a sealed trace whose header names a policy: every route belongs to an episode record (a route no
+    episode names decided a prompt for an episode the file no longer holds). A recovered or unsealed file may
+    end with routes in flight. An imported LeRobot episode's route may be followed, before any step, by the
+    routes of its language annotations (`replay.lerobot.importer`), which no episode names."""
+    if not state.sealed or state.header is None or state.header.policy is None:
+        return
+    # A route named by steps without an episode record is reported as that episode already.
+    named = state.routes_in_episodes | {e.route_id for e in state.open_episodes.values()}
+    carrier = None  # an imported episode's route, while its language annotations' routes may follow it
+    for route_id in state.route_prompts:  # in the file's order
+        if route_id in named:
+            carrier = route_id if route_id in state.imported_routes else None
+        elif carrier is None or state.steps_at_route[route_id] != state.steps_at_route[carrier]:
+            state.report.add("I2", route_id, f"route {route_id} belongs to no episode record, in a trace closed by "
+                             "its writer (every route of a policy's run is one episode's)")  # fmt: skip
 
 
 def _end(state: _State, end: TraceEnd) -> None:
     state.ended = True
+    state.sealed = end.recovery is None
     if end.recovery is not None:
         # Not its writer's close: `town trace recover` rewrote what survived of a damaged file.
         source = f" from a file with SHA-256 {end.recovered_from_sha256[:12]}..." if end.recovered_from_sha256 else ""
