@@ -237,8 +237,10 @@ def _c3_reasons(route: Route, run: RunFacts, certificate: _Certificate) -> list[
 
 
 def _capsule_signature(cap: Capsule) -> list[str]:
-    """sig(capsule text) is the capsule's own fields, when no field holds a relation phrase of its own."""
-    if spec.mentions_relation(cap.object) or spec.mentions_relation(cap.target):
+    """sig(capsule text) is the capsule's own fields, when no field holds a relation phrase of its own and
+    none runs across the relation (honest "on" + "top of cabinet" parses to target "cabinet")."""
+    if (spec.mentions_relation(cap.object) or spec.mentions_relation(cap.target)
+            or spec.relation_crosses(cap.object, cap.relation, cap.target)):
         return []  # "put the bowl on the left ..." may parse otherwise; the verifier does not guess how
     logged = (cap.signature.obj, cap.signature.rel, cap.signature.tgt)
     if logged != (cap.object, cap.relation, cap.target):

@@ -148,3 +148,18 @@ EMPTY_PLAN = memory_from_rows([{"id": "bowl", "description": "put the black bowl
 def test_raw_append_with_an_empty_plan_is_base_restored(town: MakeTown) -> None:
     interface = town(memory=EMPTY_PLAN, method="raw_append", run_id="empty-plan")
     assert_clean(_verify_fresh_trace(interface, ["put the black bowl on the plate"], None))
+
+
+TOP_OF = memory_from_rows([{"id": "cabinet", "description": "put the black bowl on top of the cabinet", "hint": "",
+                            "context": {"object": "black bowl", "relation": "on", "target": "top of the cabinet"},
+                            "raw_plan": "open the drawer"}])  # fmt: skip
+
+
+@pytest.mark.parametrize("profile", ["strict", "paper"])
+def test_a_capsule_whose_relation_runs_into_its_target_is_honest(town: MakeTown, profile: str) -> None:
+    # Found by the property above: "on" + "the top of cabinet" is read back as "on the top of" + "cabinet", so
+    # the capsule's parsed signature differs from its fields although nothing was forged; C3 must not fire.
+    interface = town(memory=TOP_OF, run_id="top-of", profile=profile)
+    report = _verify_fresh_trace(interface, ["put the black bowl on top of the top of the cabinet"], None)
+    assert_clean(report)
+    assert report.tallies["C3"].checked == 1

@@ -89,6 +89,16 @@ def mentions_relation(text: str) -> bool:
     return any(" ".join(words[i:j]) in _RELATION_OF for i in range(len(words)) for j in range(i + 1, len(words) + 1))
 
 
+def relation_crosses(obj: str, rel: str, tgt: str) -> bool:
+    """Whether, in a capsule's `<obj> <rel> the <tgt>`, a relation phrase other than `rel` itself overlaps `rel`
+    (`on` + `the top of cabinet` reads as `on the top of` + `cabinet`): its text may parse to other fields."""
+    left, middle = normalized_words(obj), normalized_words(rel)
+    words = [*left, *middle, "the", *normalized_words(tgt)]
+    a, b = len(left), len(left) + len(middle)
+    return any((i < a or j > b) and " ".join(words[i:j]) in _RELATION_OF  # reaching out of `rel`'s own words
+               for i in range(b) for j in range(max(i, a) + 1, len(words) + 1))  # fmt: skip
+
+
 def word_set(text: str) -> set[str]:
     """Lower-cased word tokens (apostrophes dropped), for the no-leak check."""
     return set(_WORD.findall(_APOSTROPHE.sub("", text.lower())))
