@@ -47,6 +47,8 @@ import sys
 import tempfile
 import time
 from collections.abc import Callable, Iterator
+from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
 from contextlib import contextmanager, nullcontext
 from dataclasses import dataclass
 from multiprocessing import get_context
@@ -256,16 +258,22 @@ def _load_parallel(con: duckdb.DuckDBPyConnection, todo: list[tuple[Path, str]],
             _StageJob(str(p), sha, os.path.join(folder, f"{i}.duckdb"), batch_rows, allow_invalid)
             for i, (p, sha) in enumerate(todo)
         ]
-        # The pool's exit terminates the workers, so a failure stops the files still staging.
-        with get_context("spawn").Pool(min(jobs, len(work))) as pool:
-            results = pool.imap(_stage, work)
+        # An executor, not a Pool: a worker that dies breaks it (BrokenProcessPool) where a Pool would wait for
+        # the lost file for ever. On any failure the files not yet staging are cancelled.
+        pool = ProcessPoolExecutor(min(jobs, len(work)), mp_context=get_context("spawn"))
+        try:
+            results = pool.map(_stage, work)
             for job in work:
                 try:
                     counts = next(results)
                 except (TraceError, LoadError, OSError) as err:
                     raise _load_error(err, job.path, tuple(loaded)) from err
+                except BrokenProcessPool as err:
+                    raise LoadError(job.path, "staging", "the worker process loading it died", tuple(loaded)) from err
                 loaded.append(_merge(con, job, counts, tuple(loaded)))
                 bar.update(counts.routes)
+        finally:
+            pool.shutdown(wait=True, cancel_futures=True)
 
 
 def _build_into(con: duckdb.DuckDBPyConnection, where: str, paths: Source, *, progress: bool, jobs: int,
