@@ -30,6 +30,7 @@ replayed pose (`world` -> `ee_replayed`): the commands replayed on the model fro
 
 from __future__ import annotations
 
+import hashlib
 import os
 import re
 import sys
@@ -50,7 +51,7 @@ from schema.clock import EpisodeClock
 from schema.constants import TOPIC_FOXGLOVE_ROUTE_LOG
 from schema.errors import DataError, TraceError, UsageError
 from schema.foxglove import FoxgloveMessage, route_log, time_of_ns
-from schema.hashing import sha256_bytes, sha256_text
+from schema.hashing import sha256_bytes, sha256_file, sha256_text
 from schema.outputs import OutputError, check_file_output, publish
 from schema.reader import iter_trace
 from schema.records import Episode, PolicyInfo, Route, RunHeader, Step
@@ -164,7 +165,8 @@ def import_lerobot(
         origin = "recorded"
     else:
         assert policy is not None
-        town = town or TownInterface(config or TownConfig(renderer=DEFAULT_RENDERER))
+        town = town or TownInterface(config or TownConfig(renderer=DEFAULT_RENDERER),
+                                     run_id=dataset_run_id(dataset.root, method))
         header = town.trace_header(policy=policy)
         plan, language = [], []
         for e in dataset.episodes:  # resolved in the order they are written: route ids count up in file order
@@ -273,6 +275,17 @@ def _check_output(out: Path, force: bool, inputs: tuple[Path | None, ...]) -> No
     if root is not None and os.path.realpath(out).startswith(os.path.realpath(root).rstrip(os.sep) + os.sep):
         raise OutputError(out, f"lies inside the dataset folder {root}; an output never replaces an input")
     check_file_output(out, force=force, inputs=inputs)
+
+
+def dataset_run_id(root: Path, method: str | None = None) -> str:
+    """The run id of a re-resolving import: `import-` and 16 hex digits of the SHA-256 of the dataset's `meta/` and
+    `data/` files (and the `--method` filter), so that one dataset imported twice, under any configuration, has
+    one run and one set of episode ids, and an audit database loads its episodes once (`verifier.db_repeats`)."""
+    digest = hashlib.sha256((method or "").encode() + b"\0")
+    top = len(root.parts)
+    for path in sorted(p for p in root.rglob("*") if p.is_file() and p.parts[top] in ("meta", "data")):
+        digest.update(path.relative_to(root).as_posix().encode() + b"\0" + sha256_file(path).encode())
+    return "import-" + digest.hexdigest()[:16]
 
 
 def _policy_option(policy_id: str | None, policy_sha256: str | None) -> PolicyInfo | None:

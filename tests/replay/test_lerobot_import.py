@@ -453,3 +453,24 @@ def test_import_speed_is_measured(town: TownInterface, tmp_path: Path) -> None:
     start = time.perf_counter()
     read_dataset(V3_FIXTURE)
     print(f"v3.0 fixture read: {time.perf_counter() - start:.3f} s")
+
+
+def test_one_dataset_imported_twice_is_one_run_that_an_audit_database_loads_once(tmp_path: Path) -> None:
+    # Re-resolving imports take their run id from the dataset's files: imported again (here under another
+    # renderer), its episodes keep their ids, and the database refuses to count them twice.
+    from town_core.config import TownConfig
+    from verifier import db
+
+    first, second, other = tmp_path / "a.mcap", tmp_path / "b.mcap", tmp_path / "other"
+    for out, renderer in ((first, "pi05"), (second, "openvla-oft")):
+        import_lerobot(V3_FIXTURE, out, config=TownConfig(renderer=renderer), policy_id=POLICY.policy_id,
+                       policy_sha256=POLICY.parameter_sha256, progress=False)  # fmt: skip
+    ids = read_trace(first).header.run_id, read_trace(second).header.run_id
+    assert ids[0] == ids[1] and ids[0].startswith("import-")
+    shutil.copytree(V3_FIXTURE, other)
+    (other / "meta" / "info.json").write_text((other / "meta" / "info.json").read_text() + "\n")
+    from replay.lerobot.importer import dataset_run_id
+
+    assert dataset_run_id(other) != ids[0]  # any byte of meta/ or data/ makes another dataset
+    with pytest.raises(db.RejectedTraceError, match=f"repeats episode .* of run {ids[0]}, already loaded from"):
+        db.build([first, second], tmp_path / "audit.duckdb", progress=False)
