@@ -82,6 +82,15 @@ class JsonSurrogateError(JsonInputError):
         super().__init__(f"{where}: field '{field}': {self.problem}")
 
 
+class JsonByteOrderMarkError(JsonInputError):
+    """JSON text that starts with a UTF-8 byte-order mark, which JSON forbids (bad data, exit 2)."""
+
+    def __init__(self, where: str) -> None:
+        self.where, self.field = where, "<file>"
+        self.problem = "starts with a UTF-8 byte-order mark (U+FEFF), which JSON does not allow: save it without one"
+        super().__init__(f"{where}: {self.problem}")
+
+
 # Where a lone surrogate may hide: a \uD800-\uDFFF escape, a surrogate character (text), its UTF-8-style bytes.
 _MAYBE_SURROGATE_TEXT = re.compile("\\\\u[dD][89a-fA-F]|[\ud800-\udfff]")
 _MAYBE_SURROGATE_BYTES = re.compile(rb"\\u[dD][89a-fA-F]|\xed[\xa0-\xbf]")
@@ -151,7 +160,8 @@ def loads_bounded(text: str | bytes, *, where: str, max_depth: int = MAX_JSON_DE
     reader with an error type of its own (`lambda e: MemoryFileError(path, e.field, e.problem)`).
     A string or key holding a lone surrogate raises `JsonSurrogateError` naming the field (through
     `error` too); text without a surrogate escape is not searched.
-    `json.JSONDecodeError` for text that is not JSON propagates unchanged, for the caller to name (a
+    Text that starts with a byte-order mark raises `JsonByteOrderMarkError` (through `error` too).
+    `json.JSONDecodeError` for other text that is not JSON propagates unchanged, for the caller to name (a
     number Python refuses to convert is raised as one too).
     """
     depth = _too_deep(text, max_depth)
@@ -164,6 +174,8 @@ def loads_bounded(text: str | bytes, *, where: str, max_depth: int = MAX_JSON_DE
             raise JsonNestingError(where, json_depth(text), max_depth) from err
         except ValueError as err:
             if isinstance(err, json.JSONDecodeError):
+                if err.pos == 0 and err.msg.startswith("Unexpected UTF-8 BOM"):
+                    raise JsonByteOrderMarkError(where) from None
                 raise
             # Not a syntax error but a value Python will not convert (an integer of more than 4,300
             # digits): raised as the JSONDecodeError every caller already names its file and field for.

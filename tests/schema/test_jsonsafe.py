@@ -124,3 +124,12 @@ def test_loads_bounded_keeps_pairs_and_escaped_backslashes() -> None:
     assert loads_bounded('["\\\\ud800"]', where="x") == ["\\ud800"]  # a backslash, then the letters: no escape
     assert lone_surrogate({"a": ["ok", {"b": "\ud800"}]}) == ("a.1.b", "\ud800")
     assert lone_surrogate({"a": "fine", "b": [1, 2.5, None, True]}) is None
+
+
+def test_text_that_starts_with_a_byte_order_mark_is_named_as_such() -> None:
+    # json.loads says only "Unexpected UTF-8 BOM", which readers reported as "not valid JSON at line 1 column 1".
+    from schema.jsonsafe import JsonByteOrderMarkError
+
+    with pytest.raises(JsonByteOrderMarkError, match=r"^memory\.json: starts with a UTF-8 byte-order mark"):
+        loads_bounded('\ufeff{"entries": []}', where="memory.json")
+    assert loads_bounded('{"entries": []}', where="memory.json") == {"entries": []}
