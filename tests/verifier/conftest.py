@@ -149,3 +149,15 @@ def episode_trace(town: Callable[..., TownInterface], trace_dir: Path) -> Path:
 def traces(strict_trace: Path, paper_trace: Path, task_prior_trace: Path, episode_trace: Path) -> Traces:
     """Every honest trace."""
     return Traces(strict_trace, paper_trace, task_prior_trace, episode_trace)
+
+
+def write_one_step_episode(writer: TraceWriter, town: TownInterface, policy: PolicyInfo, input_id: str,
+                           episode_id: str, success: bool, initial_state: str, **episode: object) -> None:  # fmt: skip
+    """An episode of the audit tests: its route (one LIBERO instruction), one step and its record, with
+    `success`, the hash of `initial_state` as its initial state, and `episode`'s fields (suite, cell, seed, ...)."""
+    route = writer.write(town.resolve("put the black bowl on the plate", input_id=input_id).route)
+    writer.write(Step(episode_id=episode_id, route_id=route.route_id, t=0, prompt_sha256=route.resolved_prompt_sha256,
+                      action=(0.0,), state_sha256=sha256_text(episode_id), generator=policy.policy_id,
+                      generator_sha256=policy.parameter_sha256))  # fmt: skip
+    writer.write(Episode(episode_id=episode_id, route_id=route.route_id, backend="test", steps=1, success=success,
+                         initial_state_sha256=sha256_text(initial_state), **episode))

@@ -14,9 +14,9 @@ from pathlib import Path
 import duckdb
 import pytest
 
-from schema.hashing import sha256_text
 from schema.io import TraceWriter
-from schema.records import Episode, PolicyInfo, Step
+from schema.records import PolicyInfo
+from tests.verifier.conftest import write_one_step_episode
 from town_core.interface import TownInterface
 from verifier import db, stats
 from verifier.audit_report import write_report
@@ -39,15 +39,8 @@ def _trace(town: TownInterface, path: Path, policy: str, method: str) -> Path:
     with TraceWriter(path, header) as writer:
         for (suite, axis), results in zip(CELLS, OUTCOMES[(policy, method)], strict=True):
             for i, success in enumerate(results):
-                route = writer.write(town.resolve("put the black bowl on the plate", input_id=f"{suite}-{i}").route)
-                episode_id = f"{suite}/{axis}/{i}"
-                writer.write(Step(episode_id=episode_id, route_id=route.route_id, t=0,
-                                  prompt_sha256=route.resolved_prompt_sha256, action=(0.0,),
-                                  state_sha256=sha256_text(episode_id), generator=info.policy_id,
-                                  generator_sha256=info.parameter_sha256))  # fmt: skip
-                writer.write(Episode(episode_id=episode_id, route_id=route.route_id, backend="test", suite=suite,
-                                     axis=axis, cell=f"{suite}/{axis}", seed=i, steps=1, success=bool(success),
-                                     initial_state_sha256=sha256_text(f"{suite}/{axis}/{i}")))  # fmt: skip
+                write_one_step_episode(writer, town, info, f"{suite}-{i}", f"{suite}/{axis}/{i}", bool(success),
+                                       f"{suite}/{axis}/{i}", suite=suite, axis=axis, cell=f"{suite}/{axis}", seed=i)
     return path
 
 

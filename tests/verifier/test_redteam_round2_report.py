@@ -27,6 +27,7 @@ from schema.io import TraceWriter
 from schema.records import Episode, PolicyInfo, Step
 from schema.recover import recover_trace
 from tests.verifier import forge
+from tests.verifier.conftest import write_one_step_episode
 from tests.verifier.forge import EPISODE, STEP, Trace
 from tests.verifier.test_forgeries import town as town_cli
 from tests.verifier.test_forgeries import verify
@@ -168,15 +169,8 @@ def _arm_trace(town: TownInterface, path: Path, outcomes: list[int]) -> Path:
     header = town.header.model_copy(update={"policy": POLICY})
     with TraceWriter(path, header) as writer:
         for i, success in enumerate(outcomes):
-            route = writer.write(town.resolve("put the black bowl on the plate", input_id=f"s{i}").route)
-            episode_id = f"object/none/{i:05d}"
-            writer.write(Step(episode_id=episode_id, route_id=route.route_id, t=0,
-                              prompt_sha256=route.resolved_prompt_sha256, action=(0.0,),
-                              state_sha256=sha256_text(episode_id), generator=POLICY.policy_id,
-                              generator_sha256=POLICY.parameter_sha256))  # fmt: skip
-            writer.write(Episode(episode_id=episode_id, route_id=route.route_id, backend="test", suite="object",
-                                 task="t", axis="none", cell="object/none", seed=i, steps=1, success=bool(success),
-                                 initial_state_sha256=sha256_text(f"state {i}")))  # fmt: skip
+            write_one_step_episode(writer, town, POLICY, f"s{i}", f"object/none/{i:05d}", bool(success), f"state {i}",
+                                   suite="object", task="t", axis="none", cell="object/none", seed=i)  # fmt: skip
     return path
 
 
